@@ -1,0 +1,35 @@
+# Set-up on a fresh machine: `make demo` runs the main job, `make test` runs the tests.
+# Each bootstraps a local virtual environment (.venv) first.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
+export NUMBA_CACHE_DIR ?= $(CURDIR)/.cache/numba
+
+.PHONY: venv demo test bench tpms check-tpms clean
+
+venv: $(STAMP)
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e ".[test]"
+	touch $(STAMP)
+
+demo: venv
+	$(BIN)/python -m sim_bridge.demo
+
+test: venv
+	$(BIN)/python -m pytest -q
+
+bench: venv
+	$(BIN)/python -m benchmarks.run
+
+# Re-derive the shipped TPMs from ../shared/data and compare (check) or rewrite them.
+check-tpms: venv
+	$(BIN)/policy-tools defaults
+tpms: venv
+	$(BIN)/policy-tools defaults --write
+
+clean:
+	rm -rf $(VENV) .cache .pytest_cache

@@ -1,0 +1,195 @@
+"""``policy-tools``: build TPMs from driving data, solve the interaction MDPs, inspect the files."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from . import __version__
+from .data.interactions import ExtractSettings
+from .data.tracks import DataError
+from .grid import Axis
+from .mdp import ConfigError, MDPConfig
+from .npzfile import ModelFileError
+from .tpm import DEFAULT_COND_AXES, DEFAULT_OUT_AX, DEFAULT_OUT_AY, TPM, Smoothing
+
+
+def _axis_arg(name: str):
+    def parse(text: str) -> Axis:
+        try:
+            lo, hi, n = text.split(",")
+            return Axis(name, float(lo), float(hi), int(n))
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"expected LO,HI,N for {name}, got {text!r} ({exc})") from None
+    return parse
+
+
+def _cmd_build_tpm(a: argparse.Namespace) -> int:
+    from .defaults import build_tpm_from
+
+    if not (a.ngsim or a.commonroad):
+        raise SystemExit("build-tpm: give at least one source (--ngsim FILE or --commonroad FILE_OR_DIR)")
+    settings = ExtractSettings(smooth_window_s=a.smooth_window)
+    sm = Smoothing(kappa=a.kappa, kappa_nb=a.kappa_nb, sigma_bins=a.sigma_bins, uniform_prior=a.uniform_prior)
+    out_ay = a.ay if a.role == "lkv" else None
+    tpm = build_tpm_from(a.role, a.ngsim, a.commonroad, a.step, settings, sm, (a.x_rel, a.y_rel, a.vx_rel), a.ax, out_ay)
+    tpm.save(a.out)
+    p = tpm.provenance
+    print(f"wrote {a.out}: {a.role} TPM from {p['interactions']} interactions, {p['samples']} samples, "
+          f"{len(p['sources'])} files")
+    return 0
+
+
+def _cmd_solve(a: argparse.Namespace) -> int:
+    from .defaults import solve_to_policy
+    from .solver import check_compatible
+
+    cfg = MDPConfig.load(a.config)
+    if a.max_iter:
+        cfg.solver["max_iter"] = a.max_iter
+    tpm = TPM.load(a.tpm)
+    try:
+        check_compatible(cfg, tpm)
+    except ValueError as exc:
+        raise SystemExit(f"solve: {a.tpm}: {exc}") from None
+    pol = solve_to_policy(cfg, tpm, a.tpm, progress=not a.quiet)
+    pol.save(a.out)
+    rep = pol.meta["solver"]
+    for it in rep["iterations"]:
+        print(f"  iteration {it['iteration']:2d}: {it['policy_changes']:9d} policy changes, Bellman residual "
+              f"{it['bellman_residual']:.3e}, evaluation {it['eval_iterations']} BiCGSTAB iterations "
+              f"(residual {it['eval_residual']:.1e})")
+    print(f"wrote {a.out}: {rep['n_states']:,} states, {rep['n_actions']} actions, converged {rep['converged']} "
+          f"in {len(rep['iterations'])} iterations, {rep['wall_s']:.1f} s")
+    return 0 if rep["converged"] else 3
+
+
+def _cmd_inspect(a: argparse.Namespace) -> int:
+    from . import inspect as ins
+    from .policy import Policy
+
+    kind = ins.file_kind(a.file)
+    if kind == "tpm":
+        t = TPM.load(a.file)
+        print(ins.describe_tpm(t))
+        if a.plot:
+            ins.plot_tpm(t, a.plot, tuple(a.at[:3]))
+    else:
+        p = Policy.load(a.file)
+        print(ins.describe_policy(p))
+        if a.plot:
+            ins.plot_policy(p, a.plot, a.at[1], a.at[3], a.at[4])
+    if a.plot:
+        print(f"wrote {a.plot}")
+    return 0
+
+
+def _cmd_defaults(a: argparse.Namespace) -> int:
+    from . import defaults as d
+
+    data = Path(a.data) if a.data else d.data_dir()
+    if a.write:
+        for role in ("lkv", "lcv"):
+            t = d.derive_default_tpm(role, data)
+            t.save(d.tpm_path(role))
+            print(f"wrote {d.tpm_path(role)} ({t.provenance['interactions']} interactions, {t.provenance['samples']} samples)")
+        return 0
+    problems = d.check_defaults(data)
+    for p in problems:
+        print(p)
+    print("shipped TPMs match the data" if not problems else "shipped TPMs DIFFER from the data")
+    return 1 if problems else 0
+
+
+def _cmd_evaluate(a: argparse.Namespace) -> int:
+    from sim_bridge.evaluation.cli import run_evaluate
+
+    return run_evaluate(a)
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="policy-tools", description=__doc__)
+    p.add_argument("--version", action="version", version=f"policy-tools {__version__}")
+    p.add_argument("-v", "--verbose", action="store_true", help="log every file read and every skipped row")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    b = sub.add_parser("build-tpm", help="build a transition probability model (eq. 1) from driving data",
+                       description="Extract confirmed lane changes with their target-lane follower from driving "
+                                   "data and count the opponent's accelerations into a TPM file.")
+    b.add_argument("--role", choices=("lkv", "lcv"), required=True,
+                   help="whose model: lkv = the LKV's model of the LCV's (a_X, a_Y); lcv = the LCV's model of the LKV's a_X")
+    b.add_argument("--ngsim", nargs="+", default=[], metavar="FILE",
+                   help="NGSIM trajectory files (raw .txt, 18-column CSV or the 25-column data.transportation.gov export)")
+    b.add_argument("--commonroad", nargs="+", default=[], metavar="FILE_OR_DIR",
+                   help="CommonRoad scenario XML files (2020a/2018b) or folders of them")
+    b.add_argument("--out", required=True, help="TPM file to write (.npz)")
+    b.add_argument("--step", type=float, default=0.5, help="time step of the MDP the TPM is for, s (default 0.5)")
+    b.add_argument("--x-rel", type=_axis_arg("x_rel"), default=DEFAULT_COND_AXES[0], metavar="LO,HI,N",
+                   help="X_rel bin centres, m (default -30,50,17)")
+    b.add_argument("--y-rel", type=_axis_arg("y_rel"), default=DEFAULT_COND_AXES[1], metavar="LO,HI,N",
+                   help="Y_rel bin centres, m (default -0.5,4.5,6)")
+    b.add_argument("--vx-rel", type=_axis_arg("vx_rel"), default=DEFAULT_COND_AXES[2], metavar="LO,HI,N",
+                   help="vX_rel bin centres, m/s (default -5,5,11)")
+    b.add_argument("--ax", type=_axis_arg("ax"), default=DEFAULT_OUT_AX, metavar="LO,HI,N",
+                   help="opponent a_X outcomes, m/s^2 (default -4,4,9)")
+    b.add_argument("--ay", type=_axis_arg("ay"), default=DEFAULT_OUT_AY, metavar="LO,HI,N",
+                   help="opponent a_Y outcomes for the lkv role, m/s^2 (default -1.5,1.5,5)")
+    b.add_argument("--kappa", type=float, default=Smoothing.kappa, help="pseudo-counts pulling a bin to its neighbourhood")
+    b.add_argument("--kappa-nb", type=float, default=Smoothing.kappa_nb, help="pseudo-counts pulling a neighbourhood to the pooled data")
+    b.add_argument("--sigma-bins", type=float, default=Smoothing.sigma_bins, help="neighbourhood Gaussian width, in bins")
+    b.add_argument("--uniform-prior", type=float, default=Smoothing.uniform_prior,
+                   help="pseudo-counts spread over all outcomes (0: never-seen accelerations keep probability 0)")
+    b.add_argument("--smooth-window", type=float, default=ExtractSettings.smooth_window_s,
+                   help="Savitzky-Golay window for speeds and accelerations, s (default 1.5)")
+    b.set_defaults(func=_cmd_build_tpm)
+
+    s = sub.add_parser("solve", help="solve an interaction MDP by policy iteration (eq. 8-9, 13-14)",
+                       description="Solve the LKV or LCV MDP against its TPM and write the policy table.")
+    s.add_argument("--config", required=True, help="MDP configuration (YAML: role, dt, gamma, grid, actions, weights)")
+    s.add_argument("--tpm", required=True, help="TPM file of the same role")
+    s.add_argument("--out", required=True, help="policy file to write (.npz)")
+    s.add_argument("--max-iter", type=int, default=0, help="policy-iteration limit (default: the config's, else 50)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=_cmd_solve)
+
+    i = sub.add_parser("inspect", help="print a TPM's or policy's settings and summary, optionally plot a slice")
+    i.add_argument("file", help="TPM or policy file")
+    i.add_argument("--plot", metavar="PNG", help="write a plot: a TPM's distribution (like the paper's Fig. 4) "
+                                                 "or a policy over X_rel x vX_rel")
+    i.add_argument("--at", type=float, nargs=5, default=[6.0, 2.5, 0.0, 0.0, 0.0],
+                   metavar=("X_REL", "Y_REL", "VX_REL", "VY_REL", "V_INT"),
+                   help="state of the slice: a TPM uses the first three, a policy fixes Y_REL, VY_REL and V_INT "
+                        "(default 6 2.5 0 0 0, the paper's Fig. 4 state)")
+    i.set_defaults(func=_cmd_inspect)
+
+    d = sub.add_parser("defaults", help="check (or rewrite) the shipped TPMs against the real data",
+                       description="Re-derive the shipped default TPMs from the NGSIM data and compare them exactly.")
+    d.add_argument("--data", help="data folder (default: $LANE_CHANGE_DATA or ../shared/data)")
+    d.add_argument("--write", action="store_true", help="rewrite the shipped TPMs instead of checking them")
+    d.set_defaults(func=_cmd_defaults)
+
+    e = sub.add_parser("evaluate", help="Monte Carlo evaluation of decision-maker pairs (the paper's Table III)")
+    try:
+        from sim_bridge.evaluation.cli import add_arguments
+    except ImportError:  # the simulation core is not installed
+        add_arguments = None
+    if add_arguments:
+        add_arguments(e)
+    e.set_defaults(func=_cmd_evaluate)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except (DataError, ConfigError, ModelFileError, FileNotFoundError) as exc:
+        print(f"policy-tools {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,206 @@
+"""Lane-change interactions (a lane changer and the target-lane vehicle behind it) and TPM samples.
+
+Extraction, as in the paper's Sec. III-A, from any :class:`~policy_tools.data.tracks.Scene`:
+
+1. split each vehicle's lane labels into runs; drop runs shorter than ``min_dwell_s`` and merge
+   neighbouring runs of the same lane (a successor lanelet is the same lane);
+2. a lane change is a run boundary between two adjacent lanes; it is *confirmed* (the vehicle crossed
+   into the adjacent lane and stayed) when its lateral offset in the target lane's frame moves by at
+   least ``confirm_shift_m`` within +-``confirm_window_s`` of the crossing;
+3. its LKV is the nearest vehicle behind the changer in the target lane at the crossing (within
+   ``max_gap_m``, centre to centre);
+4. both vehicles are expressed in the target lane's road frame (x along it, y to its left) and their
+   speeds and accelerations come from a Savitzky-Golay fit of the positions (NGSIM's own accelerations are
+   clipped at +-3.41 m/s^2 and differenced speeds spike, so they are not used).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Iterable
+
+import numpy as np
+from scipy.signal import savgol_filter
+
+from ..tpm import Samples
+from .tracks import Scene, VehicleTrack
+
+
+@dataclass(frozen=True)
+class ExtractSettings:
+    min_dwell_s: float = 1.0
+    confirm_shift_m: float = 2.0
+    confirm_window_s: float = 3.0
+    before_s: float = 4.0
+    after_s: float = 4.0
+    min_overlap_s: float = 2.0
+    max_gap_m: float = 80.0
+    smooth_window_s: float = 1.5
+    smooth_polyorder: int = 2
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Kinematics:
+    """Smoothed motion in the target lane's road frame (SI units)."""
+
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    vx: np.ndarray
+    vy: np.ndarray
+    ax: np.ndarray
+    ay: np.ndarray
+
+
+@dataclass(frozen=True)
+class Interaction:
+    source: str
+    lcv_id: str
+    lkv_id: str
+    from_lane: int
+    to_lane: int
+    t_cross: float
+    lcv: Kinematics
+    lkv: Kinematics
+
+    @property
+    def side(self) -> int:
+        """+1 when the LCV came from the LKV's left (+y), -1 from its right."""
+        return 1 if self.lcv.y[0] - self.lkv.y[0] >= 0 else -1
+
+
+@dataclass(frozen=True)
+class LaneChange:
+    vid: str
+    from_lane: int
+    to_lane: int
+    i_cross: int
+    t_cross: float
+    shift_m: float
+    confirmed: bool
+
+
+def smooth(t: np.ndarray, p: np.ndarray, window_s: float, polyorder: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Savitzky-Golay position, speed and acceleration of an evenly sampled position series."""
+    dt = float(np.median(np.diff(t)))
+    n = int(round(window_s / dt)) | 1
+    n = max(n, polyorder + 2 + (polyorder % 2 == 1))
+    n = n if n % 2 else n + 1
+    if len(p) < n:
+        n = len(p) if len(p) % 2 else len(p) - 1
+    if n <= polyorder:
+        raise ValueError(f"track of {len(p)} samples is too short to smooth")
+    kw = dict(window_length=n, polyorder=polyorder, delta=dt, mode="interp")
+    return savgol_filter(p, deriv=0, **kw), savgol_filter(p, deriv=1, **kw), savgol_filter(p, deriv=2, **kw)
+
+
+def _runs(scene: Scene, tr: VehicleTrack, min_dwell_s: float) -> list[list[int]]:
+    """[first_label, last_label, start, stop] of each lane run, short runs dropped, same lane merged."""
+    runs = []
+    lab = tr.lane
+    start = 0
+    for i in range(1, len(lab) + 1):
+        if i == len(lab) or lab[i] != lab[start]:
+            if lab[start] >= 0 and tr.t[i - 1] - tr.t[start] + scene.dt >= min_dwell_s - 1e-9:
+                runs.append([int(lab[start]), int(lab[start]), start, i])
+            start = i
+    merged: list[list[int]] = []
+    for r in runs:
+        if merged and scene.same_lane(merged[-1][1], r[0]):
+            merged[-1][1], merged[-1][3] = r[1], r[3]
+        else:
+            merged.append(r)
+    return merged
+
+
+def lane_changes(scene: Scene, s: ExtractSettings = ExtractSettings()) -> list[LaneChange]:
+    """Every lane change of every track, confirmed or not."""
+    out = []
+    for tr in scene.tracks.values():
+        runs = _runs(scene, tr, s.min_dwell_s)
+        for a, b in zip(runs[:-1], runs[1:]):
+            if not scene.adjacent(a[1], b[0]):
+                continue
+            ic = b[2]
+            _, d = scene.frame(b[0])(tr.x, tr.y)
+            lo = int(np.searchsorted(tr.t, tr.t[ic] - s.confirm_window_s - 1e-9))
+            hi = int(np.searchsorted(tr.t, tr.t[ic] + s.confirm_window_s + 1e-9)) - 1
+            shift = float(d[hi] - d[lo])
+            out.append(LaneChange(tr.vid, a[1], b[0], ic, float(tr.t[ic]), shift, abs(shift) >= s.confirm_shift_m))
+    return out
+
+
+def _follower(scene: Scene, lc: LaneChange, s: ExtractSettings) -> str | None:
+    lcv = scene.tracks[lc.vid]
+    proj = scene.frame(lc.to_lane)
+    s_lcv = proj(lcv.x[lc.i_cross], lcv.y[lc.i_cross])[0]
+    best, best_gap = None, s.max_gap_m
+    for tr in scene.tracks.values():
+        if tr.vid == lc.vid:
+            continue
+        i = tr.at(lc.t_cross)
+        if i is None or not scene.same_lane(lc.to_lane, int(tr.lane[i])):
+            continue
+        gap = float(s_lcv - proj(tr.x[i], tr.y[i])[0])
+        if 0.0 < gap < best_gap:
+            best, best_gap = tr.vid, gap
+    return best
+
+
+def extract_interactions(scene: Scene, s: ExtractSettings = ExtractSettings()) -> tuple[list[Interaction], dict[str, int]]:
+    """Confirmed lane changes with their target-lane follower, as interaction records."""
+    counts = {"lane_changes": 0, "confirmed": 0, "with_follower": 0, "interactions": 0}
+    out = []
+    for lc in lane_changes(scene, s):
+        counts["lane_changes"] += 1
+        if not lc.confirmed:
+            continue
+        counts["confirmed"] += 1
+        fid = _follower(scene, lc, s)
+        if fid is None:
+            continue
+        counts["with_follower"] += 1
+        lcv, lkv = scene.tracks[lc.vid], scene.tracks[fid]
+        t0 = max(lc.t_cross - s.before_s, lcv.t[0], lkv.t[0])
+        t1 = min(lc.t_cross + s.after_s, lcv.t[-1], lkv.t[-1])
+        if t1 - t0 < s.min_overlap_s - 1e-9:
+            continue
+        proj = scene.frame(lc.to_lane)
+        kin = []
+        for tr in (lcv, lkv):
+            x, y = proj(tr.x, tr.y)
+            px, vx, ax = smooth(tr.t, x, s.smooth_window_s, s.smooth_polyorder)
+            py, vy, ay = smooth(tr.t, y, s.smooth_window_s, s.smooth_polyorder)
+            sel = (tr.t >= t0 - 1e-6) & (tr.t <= t1 + 1e-6)
+            kin.append(Kinematics(tr.t[sel], px[sel], py[sel], vx[sel], vy[sel], ax[sel], ay[sel]))
+        if len(kin[0].t) != len(kin[1].t) or not np.allclose(kin[0].t, kin[1].t, atol=1e-6):
+            continue
+        out.append(Interaction(scene.source, lc.vid, fid, lc.from_lane, lc.to_lane, lc.t_cross, kin[0], kin[1]))
+        counts["interactions"] += 1
+    return out, counts
+
+
+def tpm_samples(interactions: Iterable[Interaction], role: str, step_s: float) -> Samples:
+    """TPM samples: relative state (eq. 2, mirrored so the LCV comes from +Y) and the opponent's mean
+    acceleration over the next ``step_s`` seconds (the MDP's step), from the smoothed speeds."""
+    parts = []
+    for it in interactions:
+        dt = float(np.median(np.diff(it.lcv.t)))
+        h = int(round(step_s / dt))
+        if h < 1 or abs(h * dt - step_s) > 1e-6 or len(it.lcv.t) <= h:
+            continue
+        m = it.side
+        a, b = it.lcv, it.lkv
+        now = slice(0, len(a.t) - h)
+        nxt = slice(h, None)
+        opp = a if role == "lkv" else b
+        parts.append(Samples(
+            x_rel=(a.x - b.x)[now],
+            y_rel=m * (a.y - b.y)[now],
+            vx_rel=(a.vx - b.vx)[now],
+            opp_ax=(opp.vx[nxt] - opp.vx[now]) / step_s,
+            opp_ay=m * (opp.vy[nxt] - opp.vy[now]) / step_s if role == "lkv" else np.zeros(len(a.t) - h),
+        ))
+    return Samples.concat(parts)

@@ -1,0 +1,192 @@
+"""The cooperative interaction MDP of the paper (eq. 3-7 and 11-12).
+
+State (eq. 3-4), the same order everywhere in the project::
+
+    s = [X_rel, Y_rel, vX_rel, vY_rel, v_intention]
+    X_rel = X_LCV - X_LKV,  Y_rel = Y_LCV - Y_LKV,  vX_rel = vX_LCV - vX_LKV,
+    vY_rel = vY_LCV (the LKV keeps its lane),  v_intention = vX_ego - v0_ego.
+
+Actions: the LKV chooses a_X; the LCV chooses (a_X, a_Y).  The opponent's accelerations w are the
+random input, drawn from the transition probability model (TPM) of eq. 1.
+
+Sign convention for Y: the simulator puts the LCV on the +Y side of the LKV (Y_rel = lane width at the
+start, 0 once it is in the LKV's lane).  Lane changes in driving data that go the other way are mirrored
+when TPM samples are made, so the MDP only sees the LCV approaching from +Y.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from .grid import Axis
+
+ROLES = ("lkv", "lcv")
+STATE_NAMES = ("x_rel", "y_rel", "vx_rel", "vy_rel", "v_int")
+
+LKV_WEIGHTS = ("alpha_safe_x", "alpha_safe_y", "alpha_comf", "alpha_int", "alpha_agg")
+LCV_WEIGHTS = ("beta_safe_x", "beta_safe_y", "beta_comf_x", "beta_comf_y", "beta_int", "beta_lc", "beta_agg")
+
+
+class ConfigError(ValueError):
+    """An MDP configuration with a missing, unknown or out-of-range field."""
+
+
+@dataclass(frozen=True)
+class MDPConfig:
+    """Everything that defines one role's MDP (the opponent outcomes come from its TPM)."""
+
+    role: str
+    dt: float
+    gamma: float
+    state_axes: tuple[Axis, ...]
+    ax: Axis
+    ay: Axis
+    weights: dict[str, float]
+    safety_eps: float = 0.05
+    name: str = ""
+    solver: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return tuple(a.n for a in self.state_axes)
+
+    @property
+    def n_states(self) -> int:
+        return int(np.prod(self.shape))
+
+    @property
+    def action_values(self) -> np.ndarray:
+        """(n_actions, k) table: k = 1 (a_X) for the LKV, 2 (a_X, a_Y) for the LCV; a_X varies slowest."""
+        ax, ay = self.ax.values, self.ay.values
+        if self.role == "lkv":
+            return ax[:, None].copy()
+        return np.stack(np.meshgrid(ax, ay, indexing="ij"), axis=-1).reshape(-1, 2)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "role": self.role,
+            "dt": self.dt,
+            "gamma": self.gamma,
+            "grid": {a.name: a.to_list() for a in self.state_axes},
+            "actions": {"ax": self.ax.to_list(), "ay": self.ay.to_list()} if self.role == "lcv"
+            else {"ax": self.ax.to_list()},
+            "weights": dict(self.weights),
+            "safety_eps": self.safety_eps,
+            "solver": dict(self.solver),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], source: str = "<config>") -> "MDPConfig":
+        def need(key: str, where: dict[str, Any] = d, prefix: str = "") -> Any:
+            if key not in where:
+                raise ConfigError(f"{source}: missing field '{prefix}{key}'")
+            return where[key]
+
+        known = {"name", "role", "dt", "gamma", "grid", "actions", "weights", "safety_eps", "solver"}
+        unknown = set(d) - known
+        if unknown:
+            raise ConfigError(f"{source}: unknown field(s) {sorted(unknown)}")
+        role = need("role")
+        if role not in ROLES:
+            raise ConfigError(f"{source}: field 'role' must be one of {ROLES}, got {role!r}")
+        dt = float(need("dt"))
+        if not 0.0 < dt <= 2.0:
+            raise ConfigError(f"{source}: field 'dt' must be in (0, 2] s, got {dt}")
+        gamma = float(need("gamma"))
+        if not 0.0 < gamma < 1.0:
+            raise ConfigError(f"{source}: field 'gamma' must be in (0, 1), got {gamma}")
+        grid = need("grid")
+        try:
+            axes = tuple(Axis.from_spec(n, need(n, grid, "grid.")) for n in STATE_NAMES)
+            acts = need("actions")
+            ax = Axis.from_spec("ax", need("ax", acts, "actions."))
+            ay = Axis.from_spec("ay", acts["ay"]) if role == "lcv" else Axis("ay", 0.0, 0.0, 1)
+        except ValueError as exc:
+            if isinstance(exc, ConfigError):
+                raise
+            raise ConfigError(f"{source}: {exc}") from None
+        if role == "lcv" and "ay" not in acts:
+            raise ConfigError(f"{source}: missing field 'actions.ay' (the LCV chooses a_Y)")
+        names = LKV_WEIGHTS if role == "lkv" else LCV_WEIGHTS
+        weights_in = need("weights")
+        extra = set(weights_in) - set(names)
+        if extra:
+            raise ConfigError(f"{source}: unknown weight(s) {sorted(extra)} for role {role} (expected {names})")
+        weights = {n: float(need(n, weights_in, "weights.")) for n in names}
+        for n in names[:2]:
+            if weights[n] <= 0:
+                raise ConfigError(f"{source}: weight '{n}' must be > 0, got {weights[n]}")
+        eps = float(d.get("safety_eps", 0.05))
+        if eps <= 0:
+            raise ConfigError(f"{source}: field 'safety_eps' must be > 0 (keeps the safety cost finite), got {eps}")
+        return cls(role, dt, gamma, axes, ax, ay, weights, eps, str(d.get("name", "")), dict(d.get("solver", {})))
+
+    @classmethod
+    def load(cls, path: str | Path) -> "MDPConfig":
+        path = Path(path)
+        try:
+            d = yaml.safe_load(path.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: no such MDP config file") from None
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+        if not isinstance(d, dict):
+            raise ConfigError(f"{path}: expected a mapping at the top level")
+        return cls.from_dict(d, str(path))
+
+    def with_weights(self, **changes: float) -> "MDPConfig":
+        """A copy with some weights changed (e.g. the driver character alpha_agg / beta_agg)."""
+        d = self.to_dict()
+        d["weights"].update(changes)
+        return MDPConfig.from_dict(d, f"{self.name}+{changes}")
+
+
+def next_state(
+    x_rel, y_rel, vx_rel, vy_rel, v_int, a_lcv_x, a_lcv_y, a_lkv_x, a_ego_x, dt: float
+) -> tuple[np.ndarray, ...]:
+    """Eq. (5): the next relative state after one step of constant accelerations.
+
+    ``a_ego_x`` is the deciding vehicle's own a_X (it drives v_intention).  Works elementwise on
+    broadcastable arrays and on floats.
+    """
+    return (
+        x_rel + vx_rel * dt,
+        y_rel + vy_rel * dt,
+        vx_rel + (a_lcv_x - a_lkv_x) * dt,
+        vy_rel + a_lcv_y * dt,
+        v_int + a_ego_x * dt,
+    )
+
+
+def safety_cost(cfg: MDPConfig, x_rel, y_rel):
+    """Eq. (7)/(12) safety term 1 / sqrt(a_X X^2 + a_Y Y^2), kept finite by ``safety_eps`` (m^2)."""
+    w = cfg.weights
+    kx, ky = (w["alpha_safe_x"], w["alpha_safe_y"]) if cfg.role == "lkv" else (w["beta_safe_x"], w["beta_safe_y"])
+    return 1.0 / np.sqrt(kx * np.square(x_rel) + ky * np.square(y_rel) + cfg.safety_eps)
+
+
+def state_cost(cfg: MDPConfig, x_rel, y_rel, v_int):
+    """The part of g (eq. 6/11) that depends on the state only: safety, intention and character."""
+    w = cfg.weights
+    g = safety_cost(cfg, x_rel, y_rel)
+    if cfg.role == "lkv":
+        return g + w["alpha_int"] * np.square(v_int) + w["alpha_agg"] * x_rel
+    return g + w["beta_int"] * np.square(v_int) + w["beta_lc"] * np.square(y_rel) + w["beta_agg"] * (-x_rel)
+
+
+def action_cost(cfg: MDPConfig, ax, ay=0.0):
+    """The comfort term of g (eq. 7/12), which depends on the action only."""
+    w = cfg.weights
+    if cfg.role == "lkv":
+        return w["alpha_comf"] * np.square(ax)
+    return w["beta_comf_x"] * np.square(ax) + w["beta_comf_y"] * np.square(ay)
+
+
+def stage_cost(cfg: MDPConfig, x_rel, y_rel, v_int, ax, ay=0.0):
+    """Total stage cost g(s, a) of eq. (6) for the LKV or eq. (11) for the LCV."""
+    return state_cost(cfg, x_rel, y_rel, v_int) + action_cost(cfg, ax, ay)

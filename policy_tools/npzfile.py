@@ -1,0 +1,74 @@
+"""A plain, pickle-free container for the project's model files (TPMs and policies).
+
+A file is a numpy ``.npz`` archive: named arrays plus one ``meta`` entry holding a JSON document with
+the file kind (``format``) and its ``version``.  Loading never unpickles (``allow_pickle=False``), and
+every way a file can be wrong (missing, not a zip, truncated, another kind or version, a missing or
+malformed array) raises :class:`ModelFileError` naming the file and the field.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+class ModelFileError(ValueError):
+    """A TPM or policy file that cannot be used, with the reason."""
+
+
+def sha256_of(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def save(path: str | Path, kind: str, version: int, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+    """Write ``arrays`` and ``meta`` (JSON-serialisable) to ``path`` atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    doc = {"format": kind, "version": version, **meta}
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, meta=np.array(json.dumps(doc, sort_keys=True)), **arrays)
+    tmp.replace(path)
+
+
+def load(path: str | Path, kind: str, version: int, required: dict[str, str]) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Read a file written by :func:`save`; ``required`` maps array names to their dtype kind ('f', 'i', 'u')."""
+    path = Path(path)
+    if not path.is_file():
+        raise ModelFileError(f"{path}: no such {kind} file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            names = set(z.files)
+            if "meta" not in names:
+                raise ModelFileError(f"{path}: not a {kind} file (no 'meta' entry)")
+            meta = json.loads(str(z["meta"]))
+            arrays = {n: z[n] for n in names - {"meta"}}
+    except ModelFileError:
+        raise
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
+        raise ModelFileError(f"{path}: corrupt or truncated {kind} file ({type(exc).__name__}: {exc})") from None
+    if meta.get("format") != kind:
+        raise ModelFileError(f"{path}: field 'format' is {meta.get('format')!r}, expected {kind!r}")
+    if meta.get("version") != version:
+        raise ModelFileError(
+            f"{path}: field 'version' is {meta.get('version')!r}; this policy_tools reads {kind} version {version}"
+        )
+    for name, dtype_kind in required.items():
+        if name not in arrays:
+            raise ModelFileError(f"{path}: missing array '{name}'")
+        if arrays[name].dtype.kind not in dtype_kind:
+            raise ModelFileError(f"{path}: array '{name}' has dtype {arrays[name].dtype}, expected kind {dtype_kind!r}")
+    return meta, arrays
+
+
+def require_shape(path: str | Path, name: str, array: np.ndarray, shape: tuple[int, ...]) -> None:
+    if array.shape != tuple(shape):
+        raise ModelFileError(f"{path}: array '{name}' has shape {array.shape}, but its grids need {tuple(shape)}")

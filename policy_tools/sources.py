@@ -1,0 +1,46 @@
+"""From driving-data files to TPM samples, with the provenance that goes into a TPM file."""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+from .data.commonroad import read_commonroad
+from .data.interactions import ExtractSettings, Interaction, extract_interactions
+from .data.ngsim import read_ngsim
+from .data.tracks import DataError
+from .npzfile import sha256_of
+
+log = logging.getLogger(__name__)
+
+
+def expand_commonroad(paths: list[str]) -> list[Path]:
+    """Files as given, and the ``*.xml`` files of directories (sorted)."""
+    out = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            files = sorted(p.glob("*.xml"))
+            if not files:
+                raise DataError(f"{p}: directory holds no CommonRoad *.xml file")
+            out += files
+        else:
+            out.append(p)
+    return out
+
+
+def collect(ngsim: list[str], commonroad: list[str], settings: ExtractSettings = ExtractSettings(),
+            root: Path | None = None) -> tuple[list[Interaction], list[dict[str, Any]]]:
+    """Read every source, extract interactions; returns them and one provenance record per file."""
+    interactions: list[Interaction] = []
+    records = []
+    jobs = [("ngsim", Path(p)) for p in ngsim] + [("commonroad", p) for p in expand_commonroad(commonroad)]
+    for kind, path in jobs:
+        scene, report = read_ngsim(path) if kind == "ngsim" else read_commonroad(path)
+        found, counts = extract_interactions(scene, settings)
+        interactions += found
+        name = str(path.relative_to(root)) if root and path.is_relative_to(root) else path.name
+        records.append({"file": name, "format": kind if kind == "commonroad" else f"ngsim/{scene.layout}",
+                        "sha256": sha256_of(path), "rows": report.rows, "rows_used": report.used,
+                        "skipped": dict(report.skipped), **counts})
+        log.info("%s: %s", name, counts)
+    return interactions, records
