@@ -362,8 +362,9 @@ def policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool = True, max_iter: 
             # Inexact policy iteration: while the policy still changes a lot, evaluate only as
             # accurately as the Bellman residual warrants; the final evaluation uses the full tolerance.
             scale = float(np.max(np.abs(J))) or 1.0
-            tol_k = min(1e-3, max(rtol, 1e-2 * bellman_res / scale))
+            tol_k = min(1e-2, max(rtol, 1e-2 * bellman_res / scale))
             pol = new_pol
+            J = q  # T J, one value-iteration step ahead of J: a closer start for the new policy's value
         J, n_ev, res = op.evaluate(pol, J, tol_k, eval_maxiter)
         rec.update(eval_iterations=n_ev, eval_residual=res, eval_s=round(time.perf_counter() - te, 4))
         iterations.append(rec)

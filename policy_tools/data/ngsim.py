@@ -36,6 +36,7 @@ class NgsimScene:
     dt: float
     tracks: dict[str, VehicleTrack]
     layout: str
+    t0_ms: float = 0.0  # Global_Time of t = 0
 
     def adjacent(self, a: int, b: int) -> bool:
         return a > 0 and b > 0 and abs(a - b) == 1
@@ -119,7 +120,7 @@ def read_ngsim(path: str | Path, location: str | None = None) -> tuple[NgsimScen
         loc = r[loc_col].strip() if loc_col is not None else loc_default
         key = (loc, int(vals["vehicle_id"]), int(vals["total_frames"]))
         records.setdefault(key, []).append(
-            (vals["global_time"] / 1000.0, vals["local_y"] * FT, -vals["local_x"] * FT, vals["lane_id"],
+            (vals["global_time"], vals["local_y"] * FT, -vals["local_x"] * FT, vals["lane_id"],
              vals["v_length"] * FT, vals["v_width"] * FT))
     if report.rows == 0:
         raise DataError(f"{path}: no data rows")
@@ -127,10 +128,13 @@ def read_ngsim(path: str | Path, location: str | None = None) -> tuple[NgsimScen
         report.log()
         raise DataError(f"{path}: {sum(report.skipped.values())} of {report.rows} rows unusable; "
                         f"not an NGSIM trajectory file? ({'; '.join(report.examples[:2])})")
+    # times in s from the file's first Global_Time (ms; exact in float64), keeping sub-ms precision
+    t0_ms = min(r[0] for recs in records.values() for r in recs) if records else 0.0
     tracks: dict[str, VehicleTrack] = {}
     steps = []
     for (loc, vid, total), recs in records.items():
         a = np.array(recs)
+        a[:, 0] = (a[:, 0] - t0_ms) / 1000.0
         a = a[np.argsort(a[:, 0], kind="stable")]
         dup = np.diff(a[:, 0]) == 0
         if dup.any():
@@ -154,4 +158,4 @@ def read_ngsim(path: str | Path, location: str | None = None) -> tuple[NgsimScen
                                     float(np.median(seg[:, 4])), float(np.median(seg[:, 5])))
             report.used += len(seg)
     report.log()
-    return NgsimScene(str(path), dt, out, layout), report
+    return NgsimScene(str(path), dt, out, layout, t0_ms), report

@@ -1,0 +1,39 @@
+"""Shared test set-up: network isolation for every ROS test, data location, small MDP grids."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
+
+REPO = Path(__file__).resolve().parent.parent
+DATA = Path(os.environ.get("LANE_CHANGE_DATA", REPO.parent / "shared" / "data"))
+
+
+@pytest.fixture(scope="session")
+def data_dir() -> Path:
+    if not (DATA / "commonroad_ngsim").is_dir():
+        pytest.skip(f"real NGSIM data not found at {DATA} (set LANE_CHANGE_DATA to the shared/data folder)")
+    return DATA
+
+
+def small_grid(role: str) -> dict:
+    """A ~100k-state grid with the default steps' alignment (for behaviour tests)."""
+    g = {"x_rel": [-30.0, 30.0, 16], "y_rel": [-0.5, 4.5, 6], "vx_rel": [-4.0, 4.0, 17], "v_int": [-6.0, 6.0, 7]}
+    g["vy_rel"] = [-1.5, 1.5, 9] if role == "lkv" else [-1.5, 1.5, 5]
+    return g
+
+
+def small_config(role: str, **weights: float) -> dict:
+    if role == "lkv":
+        w = dict(alpha_safe_x=0.04, alpha_safe_y=0.25, alpha_comf=0.05, alpha_int=0.02, alpha_agg=0.0)
+        acts = {"ax": [-4.0, 4.0, 9]}
+    else:
+        w = dict(beta_safe_x=0.04, beta_safe_y=0.25, beta_comf_x=0.05, beta_comf_y=0.05, beta_int=0.02,
+                 beta_lc=0.05, beta_agg=0.0)
+        acts = {"ax": [-4.0, 4.0, 9], "ay": [-1.5, 1.5, 3]}
+    w.update(weights)
+    return {"role": role, "dt": 0.5, "gamma": 0.95, "grid": small_grid(role), "actions": acts, "weights": w}

@@ -1,0 +1,157 @@
+"""The paper's equations pinned by hand-worked numbers (eq. 5, 7, 12, the Bellman backup of eq. 9)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from policy_tools.grid import Axis
+from policy_tools.mdp import ConfigError, MDPConfig, next_state, safety_cost, stage_cost
+from policy_tools.solver import Operator, initial_policy, policy_iteration
+from policy_tools.tpm import Samples, build
+
+from conftest import small_config
+
+
+def tiny_tpm(role: str, ax: float = 0.0, ay: float = 0.0, n: int = 50):
+    s = Samples(np.zeros(n), np.full(n, 2.0), np.zeros(n), np.full(n, ax), np.full(n, ay))
+    return build(s, role)
+
+
+def test_eq5_transition_by_hand():
+    # X=10, Y=3.5, vX=-1, vY=-0.5, v_int=2; LCV (1, -0.5), LKV a_X=-2, the LKV decides; dt=0.5
+    out = next_state(10.0, 3.5, -1.0, -0.5, 2.0, 1.0, -0.5, -2.0, -2.0, 0.5)
+    assert out == pytest.approx((9.5, 3.25, 0.5, -0.75, 1.0), abs=1e-15)
+
+
+def _cfg(role: str, **w) -> MDPConfig:
+    d = small_config(role, **w)
+    d["safety_eps"] = 1e-12
+    return MDPConfig.from_dict(d)
+
+
+def test_eq7_lkv_cost_by_hand():
+    cfg = _cfg("lkv", alpha_safe_x=1.0, alpha_safe_y=1.0, alpha_comf=0.1, alpha_int=0.02, alpha_agg=0.01)
+    # safety 1/sqrt(9+16)=0.2, comfort 0.1*4=0.4, intention 0.02*9=0.18, character 0.01*3=0.03
+    assert stage_cost(cfg, 3.0, 4.0, 3.0, 2.0) == pytest.approx(0.81, abs=1e-9)
+
+
+def test_eq12_lcv_cost_by_hand():
+    cfg = _cfg("lcv", beta_safe_x=1.0, beta_safe_y=1.0, beta_comf_x=0.1, beta_comf_y=0.2, beta_int=0.01,
+               beta_lc=0.05, beta_agg=0.02)
+    # safety 1/sqrt(36+64)=0.1, comfort 0.1*1+0.2*0.25=0.15, intention 0.01*4+0.05*64=3.24, character 0.02*6
+    assert stage_cost(cfg, -6.0, 8.0, 2.0, 1.0, 0.5) == pytest.approx(0.1 + 0.15 + 3.24 + 0.12, abs=1e-9)
+
+
+def test_safety_cost_finite_at_zero_distance():
+    cfg = MDPConfig.from_dict(small_config("lkv"))
+    assert safety_cost(cfg, 0.0, 0.0) == pytest.approx(1 / np.sqrt(cfg.safety_eps))
+    with pytest.raises(ConfigError, match="safety_eps"):
+        MDPConfig.from_dict({**small_config("lkv"), "safety_eps": 0.0})
+
+
+def test_config_errors_name_the_field():
+    d = small_config("lcv")
+    del d["weights"]["beta_lc"]
+    with pytest.raises(ConfigError, match="weights.beta_lc"):
+        MDPConfig.from_dict(d)
+    with pytest.raises(ConfigError, match="gamma"):
+        MDPConfig.from_dict({**small_config("lkv"), "gamma": 1.0})
+    with pytest.raises(ConfigError, match="unknown weight"):
+        MDPConfig.from_dict(small_config("lkv", beta_agg=1.0))
+
+
+def test_one_state_bellman_backup_by_hand():
+    """Q(s, a) for one grid state, interpolating by hand on a 2-node-per-axis grid."""
+    d = {"role": "lkv", "dt": 0.5, "gamma": 0.9,
+         "grid": {"x_rel": [0.0, 4.0, 2], "y_rel": [0.0, 2.0, 2], "vx_rel": [-1.0, 1.0, 2], "vy_rel": [-1.0, 1.0, 2],
+                  "v_int": [-1.0, 1.0, 2]},
+         "actions": {"ax": [-1.0, 1.0, 2]},
+         "weights": {"alpha_safe_x": 1.0, "alpha_safe_y": 1.0, "alpha_comf": 0.5, "alpha_int": 0.25, "alpha_agg": 0.1}}
+    cfg = MDPConfig.from_dict(d)
+    # opponent: the LCV's a_X is +1 (prob 0.75) or -1 (0.25), a_Y = 0 (one outcome axis node... use a 1-node ay)
+    n = 100
+    ax = np.r_[np.full(75, 1.0), np.full(25, -1.0)]
+    s = Samples(np.zeros(n), np.zeros(n), np.zeros(n), ax, np.zeros(n))
+    tpm = build(s, "lkv", (Axis("x_rel", 0, 0, 1), Axis("y_rel", 0, 0, 1), Axis("vx_rel", 0, 0, 1)),
+                Axis("ax", -1, 1, 2), Axis("ay", 0, 0, 1))
+    J = np.arange(32, dtype=float).reshape(cfg.shape)  # J[i,j,k,l,m] = 16i+8j+4k+2l+m
+    op = Operator(cfg, tpm)
+    pol = np.zeros(cfg.shape, np.int32)  # a_X = -1 everywhere
+    # state: X=0, Y=0, vX=+1, vY=+1, v_int=+1; own action a=-1
+    # X' = 0.5 -> weight 0.125 on X=4; Y' = 0.5 -> 0.25 on Y=2; v_int' = 0.5 -> 0.75 on v=+1; vY' = 1 (clamped)
+    # vX' = 1 + (w + 1) * 0.5: w=+1 -> 2 (clamped to node 1); w=-1 -> 1 (node 1)
+    ev = 16 * 0.125 + 8 * 0.25 + 4 * 1.0 + 2 * 1.0 + 1 * 0.75
+    g = 1 / np.sqrt(0 + 0 + cfg.safety_eps) + 0.5 * 1 + 0.25 * 1 + 0.1 * 0
+    expected_next = op.expected_next(J, pol)[0, 0, 1, 1, 1]
+    assert expected_next == pytest.approx(ev, abs=1e-12)
+    pol_new, q = op.improve(J, pol)
+    # a=+1: v_int' = 1.5 (clamped 1); vX' = 1 + (w - 1) * 0.5 -> 1 (w=+1) or 0 (w=-1: weight 0.5 on node 1)
+    ev_up = 16 * 0.125 + 8 * 0.25 + 4 * (0.75 * 1 + 0.25 * 0.5) + 2 * 1.0 + 1 * 1.0
+    q_down, q_up = g + 0.9 * ev, g + 0.9 * ev_up
+    assert q[0, 0, 1, 1, 1] == pytest.approx(min(q_down, q_up), abs=1e-12)
+    assert pol_new[0, 0, 1, 1, 1] == int(q_up < q_down)
+
+
+def test_tiny_mdp_closed_form():
+    """Only v_intention matters: brake from +1 to 0 iff 4 a_comf < a_int gamma / (1 - gamma)."""
+    def solve(a_comf):
+        d = {"role": "lkv", "dt": 0.5, "gamma": 0.9,
+             "grid": {"x_rel": [100.0, 100.0, 1], "y_rel": [0.0, 0.0, 1], "vx_rel": [0.0, 0.0, 1],
+                      "vy_rel": [0.0, 0.0, 1], "v_int": [-1.0, 1.0, 3]},
+             "actions": {"ax": [-2.0, 2.0, 3]},
+             "weights": {"alpha_safe_x": 0.04, "alpha_safe_y": 1.0, "alpha_comf": a_comf, "alpha_int": 1.0,
+                         "alpha_agg": 0.0}}
+        cfg = MDPConfig.from_dict(d)
+        r = policy_iteration(cfg, tiny_tpm("lkv"), progress=False)
+        return cfg, r
+    g_safe = 1 / np.sqrt(0.04 * 100**2 + 0.05)
+    cfg, r = solve(1.0)  # 4 < 9: brake
+    assert cfg.action_values[r.policy[0, 0, 0, 0, 2], 0] == -2.0
+    assert r.value[0, 0, 0, 0, 2] == pytest.approx(g_safe / 0.1 + 1 + 4, rel=1e-7)
+    assert r.value[0, 0, 0, 0, 1] == pytest.approx(g_safe / 0.1, rel=1e-7)
+    cfg, r = solve(3.0)  # 12 > 9: keep the speed error
+    assert cfg.action_values[r.policy[0, 0, 0, 0, 2], 0] == 0.0
+    assert r.value[0, 0, 0, 0, 2] == pytest.approx((g_safe + 1) / 0.1, rel=1e-7)
+
+
+def test_policy_iteration_never_increases_cost():
+    cfg = MDPConfig.from_dict(small_config("lkv"))
+    rng = np.random.default_rng(1)
+    n = 400
+    tpm = build(Samples(rng.uniform(-30, 30, n), rng.uniform(0, 4, n), rng.uniform(-4, 4, n),
+                        rng.normal(0, 1, n), rng.normal(0, 0.5, n)), "lkv")
+    op = Operator(cfg, tpm)
+    pol = initial_policy(cfg)
+    J, _, _ = op.evaluate(pol, None, 1e-10, 2000)
+    values = [J]
+    for _ in range(6):
+        pol_new, _ = op.improve(J, pol)
+        if np.array_equal(pol_new, pol):
+            break
+        pol = pol_new
+        J, _, _ = op.evaluate(pol, J, 1e-10, 2000)
+        values.append(J)
+    assert len(values) >= 3
+    for a, b in zip(values[:-1], values[1:]):
+        assert np.all(b <= a + 1e-6 * (1 + np.abs(a)))
+        assert b.sum() < a.sum()
+
+
+def test_fast_solver_matches_reference():
+    from policy_tools import reference
+
+    d = small_config("lkv")
+    d["grid"] = {"x_rel": [-20.0, 20.0, 6], "y_rel": [-0.5, 4.5, 3], "vx_rel": [-2.0, 2.0, 9],
+                 "vy_rel": [-1.5, 1.5, 9], "v_int": [-4.0, 4.0, 5]}
+    cfg = MDPConfig.from_dict(d)
+    rng = np.random.default_rng(2)
+    n = 300
+    tpm = build(Samples(rng.uniform(-20, 20, n), rng.uniform(0, 4, n), rng.uniform(-2, 2, n),
+                        rng.normal(0, 1, n), rng.normal(0, 0.5, n)), "lkv")
+    P = reference.transition_matrices(cfg, tpm)
+    for Pa in P:
+        assert np.allclose(np.asarray(Pa.sum(axis=1)).ravel(), 1.0)
+    pol_ref, J_ref, _ = reference.policy_iteration(cfg, tpm)
+    r = policy_iteration(cfg, tpm, progress=False)
+    assert np.allclose(r.value.ravel(), J_ref, rtol=1e-6)
+    assert np.mean(r.policy.ravel() == pol_ref) > 0.999
