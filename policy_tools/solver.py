@@ -257,6 +257,98 @@ def _backup(VI, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, 
                                 out_pol[i, j, k, l, m] = pol[m]
 
 
+@nb.njit(parallel=True, cache=True, fastmath=True)
+def _expect(VI, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, act_ax, act_ay, w_ax, w_ay,
+            sup_n, sup_w, sup_p, policy, out_v):
+    """Policy evaluation's backup: out_v = P_pi J, the expected (interpolated) J of the next state.
+
+    Each state may use another action, so the innermost loop over v_int gathers: the per-state
+    offsets into VI (own action, vX' node) are computed once per row and outcome.
+    """
+    NX, NY, NV, NVY, NI = policy.shape
+    n_wax = T_kv0.shape[2]
+    sk = NVY * NI
+    for i in nb.prange(NX):
+        xi = np.empty(4, np.int64)
+        yj = np.empty(4, np.int64)
+        wc = np.empty(4)
+        base = np.empty(NI, np.int64)
+        koff = np.empty((n_wax, NI), np.int64)
+        kfr = np.empty((n_wax, NI))
+        acc = np.empty(NI)
+        ayi_m = np.empty(NI, np.int64)
+        flat = VI.reshape(-1)
+        for j in range(NY):
+            for k in range(NV):
+                ns = sup_n[i, j, k]
+                for l in range(NVY):
+                    nc = 0
+                    for ci in range(2):
+                        wi = T_wx1[i, k] if ci else 1.0 - T_wx1[i, k]
+                        if wi == 0.0:
+                            continue
+                        for cj in range(2):
+                            wj = T_wy1[j, l] if cj else 1.0 - T_wy1[j, l]
+                            if wj == 0.0:
+                                continue
+                            xi[nc] = T_ix0[i, k] + ci
+                            yj[nc] = T_iy0[j, l] + cj
+                            wc[nc] = wi * wj
+                            nc += 1
+                    uniform_ay = True
+                    for m in range(NI):
+                        a = policy[i, j, k, l, m]
+                        axi = act_ax[a]
+                        ayi_m[m] = act_ay[a]
+                        if ayi_m[m] != ayi_m[0]:
+                            uniform_ay = False
+                        base[m] = axi * (NX * NY * NV * sk) + m
+                        for wx in range(n_wax):
+                            koff[wx, m] = T_kv0[k, axi, wx] * sk
+                            kfr[wx, m] = T_wv1[k, axi, wx]
+                        acc[m] = 0.0
+                    for t in range(ns):
+                        w = sup_w[i, j, k, t]
+                        p = sup_p[i, j, k, t]
+                        wx = w_ax[w]
+                        if vy_own and not uniform_ay:
+                            # the LCV's own a_Y differs along the row: one state at a time
+                            for m in range(NI):
+                                yi = ayi_m[m]
+                                l0 = T_lv0[l, yi]
+                                fl = T_wl1[l, yi]
+                                for cl in range(2):
+                                    wl = fl if cl else 1.0 - fl
+                                    if wl == 0.0:
+                                        continue
+                                    for c in range(nc):
+                                        off = (xi[c] * NY + yj[c]) * NV * sk + (l0 + cl) * NI
+                                        v = flat[base[m] + off + koff[wx, m]]
+                                        fk = kfr[wx, m]
+                                        if fk != 0.0:
+                                            v = (1.0 - fk) * v + fk * flat[base[m] + off + koff[wx, m] + sk]
+                                        acc[m] += p * wl * wc[c] * v
+                            continue
+                        yi = ayi_m[0] if vy_own else w_ay[w]
+                        l0 = T_lv0[l, yi]
+                        fl = T_wl1[l, yi]
+                        for cl in range(2):
+                            wl = fl if cl else 1.0 - fl
+                            if wl == 0.0:
+                                continue
+                            for c in range(nc):
+                                coef = p * wl * wc[c]
+                                off = (xi[c] * NY + yj[c]) * NV * sk + (l0 + cl) * NI
+                                for m in range(NI):
+                                    v = flat[base[m] + off + koff[wx, m]]
+                                    fk = kfr[wx, m]
+                                    if fk != 0.0:
+                                        v = (1.0 - fk) * v + fk * flat[base[m] + off + koff[wx, m] + sk]
+                                    acc[m] += coef * v
+                    for m in range(NI):
+                        out_v[i, j, k, l, m] = acc[m]
+
+
 class Operator:
     """The MDP's Bellman operators on value arrays of the grid's shape."""
 
@@ -275,8 +367,7 @@ class Operator:
         """(P_pi J)(s): expected J of the next state under ``policy``."""
         _interp_vint(J, self.T.im0, self.T.wi1, self._VI)
         out = np.empty(self.shape)
-        _backup(self._VI, *self._tables(), self.T.g_state, self.T.g_act, self.cfg.gamma, policy, False, 0.0,
-                out, np.empty((1,) * 5, np.int32))
+        _expect(self._VI, *self._tables(), policy, out)
         return out
 
     def stage_cost(self, policy: np.ndarray) -> np.ndarray:
