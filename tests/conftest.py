@@ -29,10 +29,10 @@ def small_grid(role: str) -> dict:
 
 def small_config(role: str, **weights: float) -> dict:
     if role == "lkv":
-        w = dict(alpha_safe_x=0.04, alpha_safe_y=0.25, alpha_comf=0.05, alpha_int=0.02, alpha_agg=0.0)
+        w = dict(alpha_safe_x=0.01, alpha_safe_y=0.0625, alpha_comf=0.05, alpha_int=0.02, alpha_agg=0.0)
         acts = {"ax": [-4.0, 4.0, 9]}
     else:
-        w = dict(beta_safe_x=0.04, beta_safe_y=0.25, beta_comf_x=0.05, beta_comf_y=0.05, beta_int=0.02,
+        w = dict(beta_safe_x=0.01, beta_safe_y=0.0625, beta_comf_x=0.05, beta_comf_y=0.05, beta_int=0.02,
                  beta_lc=0.05, beta_agg=0.0)
         acts = {"ax": [-4.0, 4.0, 9], "ay": [-1.5, 1.5, 3]}
     w.update(weights)

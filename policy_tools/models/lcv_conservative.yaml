@@ -14,14 +14,14 @@ actions:
   ax: [-4.0, 4.0, 9]
   ay: [-1.5, 1.5, 5]
 weights:
-  beta_safe_x: 0.04
-  beta_safe_y: 0.25
+  beta_safe_x: 0.01
+  beta_safe_y: 0.0625
   beta_comf_x: 0.05
   beta_comf_y: 0.05
   beta_int: 0.02
   beta_lc: 0.05
   beta_agg: -0.01
-safety_eps: 0.05   # m^2 added under the safety cost's square root: finite at zero distance
+safety_eps: 0.01   # m^2 added under the safety cost's square root: finite at zero distance
 solver:
   max_iter: 50
   eval_rtol: 1.0e-8

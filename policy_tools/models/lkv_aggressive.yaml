@@ -13,12 +13,12 @@ grid:
 actions:
   ax: [-4.0, 4.0, 9]
 weights:
-  alpha_safe_x: 0.04
-  alpha_safe_y: 0.25
+  alpha_safe_x: 0.01
+  alpha_safe_y: 0.0625
   alpha_comf: 0.05
   alpha_int: 0.02
   alpha_agg: 0.01
-safety_eps: 0.05   # m^2 added under the safety cost's square root: finite at zero distance
+safety_eps: 0.01   # m^2 added under the safety cost's square root: finite at zero distance
 solver:
   max_iter: 50
   eval_rtol: 1.0e-8

@@ -1,0 +1,303 @@
+"""Decision-makers behind one interface: observe both vehicles, return a road-frame command (a_X, a_Y).
+
+* :class:`SdpDriver` - the paper's SDP policy look-up (eq. 10 / 15) for either role;
+* :class:`IdmDriver` - the Intelligent Driver Model (eq. 16) for the LKV;
+* :class:`GtDriver` - the Stackelberg lane-change controller (eq. 17) with a PI yaw-rate lateral
+  controller, for the LCV;
+* :class:`ScriptedDriver` - fixed acceleration profiles (constant, conservative, aggressive) for
+  either role, for the paper's Figs. 6-9 style experiments.
+
+Every driver is called at its decision rate with the (possibly noisy) observation of the opponent and
+its own true state; ``Observation`` carries both plus the run's constants.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from scipy.special import ndtr
+
+from .vehicle import LENGTH, WIDTH, VehicleState
+
+
+@dataclass(frozen=True)
+class Observation:
+    t: float
+    ego: VehicleState
+    other: VehicleState
+    v0: float  # the ego's target speed
+    lane_width: float
+    target_y: float  # the centre of the lane the LCV changes into (the LKV's lane)
+
+
+@dataclass(frozen=True)
+class Command:
+    ax: float
+    ay: float = 0.0
+
+
+class Driver(Protocol):
+    role: str
+    name: str
+
+    def reset(self) -> None: ...
+
+    def decide(self, obs: Observation) -> Command: ...
+
+
+def relative_state(role: str, obs: Observation) -> np.ndarray:
+    """The MDP state of eq. (3)-(4) for the deciding vehicle: [X_rel, Y_rel, vX_rel, vY_rel, v_int]."""
+    lcv, lkv = (obs.ego, obs.other) if role == "lcv" else (obs.other, obs.ego)
+    return np.array([lcv.x - lkv.x, lcv.y - lkv.y, lcv.vx - lkv.vx, lcv.vy - lkv.vy, obs.ego.vx - obs.v0])
+
+
+class SdpDriver:
+    """Look-up of a solved SDP policy; the driver character is the policy's (alpha_agg / beta_agg)."""
+
+    name = "sdp"
+
+    def __init__(self, policy, role: str) -> None:
+        if policy.role != role:
+            raise ValueError(f"an {policy.role.upper()} policy cannot drive the {role.upper()}")
+        self.policy, self.role = policy, role
+        self.clamped = 0
+
+    def reset(self) -> None:
+        self.clamped = 0
+
+    def decide(self, obs: Observation) -> Command:
+        a = self.policy.action(relative_state(self.role, obs))
+        self.clamped += self.policy.last_clamped
+        return Command(float(a[0]), float(a[1]) if self.role == "lcv" else 0.0)
+
+
+@dataclass
+class IdmParams:
+    """Treiber, Hennecke & Helbing, Phys. Rev. E 62, 1805 (2000): T 1.6 s, s0 2 m, b 1.67 m/s^2, delta 4;
+    a_max is set to the SDP policy's maximum acceleration (4 m/s^2), as in the paper."""
+
+    a_max: float = 4.0
+    b: float = 1.67
+    T: float = 1.6
+    s0: float = 2.0
+    delta: float = 4.0
+    a_min: float = -4.0  # the same braking bound as the SDP's action set
+
+
+def idm_acceleration(v: float, v0: float, gap: float | None, dv: float, p: IdmParams) -> float:
+    """Eq. (16): a_max [1 - (v/v0)^delta - (s*/s)^2], s* = s0 + v T + v dv / (2 sqrt(a b)); dv = v - v_leader."""
+    free = 1.0 - (max(v, 0.0) / v0) ** p.delta
+    if gap is None:
+        return p.a_max * free
+    s_star = p.s0 + max(0.0, v * p.T + v * dv / (2.0 * math.sqrt(p.a_max * p.b)))
+    return p.a_max * (free - (s_star / max(gap, 0.1)) ** 2)
+
+
+class IdmDriver:
+    """IDM for the LKV.  Its leader is the LCV only once the LCV is ahead and its footprint reaches into
+    the LKV's lane (in or entering it); before that the road ahead is free."""
+
+    name = "idm"
+
+    def __init__(self, params: IdmParams | None = None, role: str = "lkv") -> None:
+        if role != "lkv":
+            raise ValueError("the IDM drives the lane-keeping vehicle (role 'lkv')")
+        self.p, self.role = params or IdmParams(), role
+
+    def reset(self) -> None:
+        pass
+
+    def decide(self, obs: Observation) -> Command:
+        me, other = obs.ego, obs.other
+        entering = abs(other.y - me.y) < (obs.lane_width + WIDTH) / 2
+        if other.x > me.x and entering:
+            a = idm_acceleration(me.vx, obs.v0, other.x - me.x - LENGTH, me.vx - other.vx, self.p)
+        else:
+            a = idm_acceleration(me.vx, obs.v0, None, 0.0, self.p)
+        return Command(min(max(a, self.p.a_min), self.p.a_max))
+
+
+@dataclass
+class GtParams:
+    """Forms after Yoo & Langari (ASME DSCC 2012/2013) as collected in ``../shared/notes/baselines.md``."""
+
+    q: float = 0.5  # the LCV's aggressiveness in [0, 1]
+    mu_q: float = 0.5
+    sigma_q: float = 0.2  # beta(q) = Phi((q - mu_q) / sigma_q)
+    t_c: float = 3.0  # s, lane-change duration over one lane width
+    sigma_h: float = 1.2  # s, safety factor width on the time headway
+    sigma_space: float = 1.0  # s, space factor width on the signed time gap
+    w: float = 0.1  # f_w = exp(-w (a - a_prev)^2)
+    accels: tuple[float, ...] = tuple(np.arange(-4.0, 4.01, 0.5))  # the leader's candidates
+    follower_accels: tuple[float, ...] = tuple(np.arange(-4.0, 4.01, 1.0))
+    h_go: float = 0.6  # s, predicted headway needed to start the lateral move
+    k_yaw: float = 2.0  # 1/s, heading correction of the yaw-rate reference
+    kp: float = 0.2
+    ki: float = 0.5  # PI gains on the yaw-rate error
+
+
+def safety_factor(h, sigma: float):
+    """SF(h) = 2 (1 - exp(-h^2 / (2 sigma^2))) - 1: -1 at zero headway, about +1 beyond 3 s."""
+    return 2.0 * (1.0 - np.exp(-np.square(h) / (2 * sigma * sigma))) - 1.0
+
+
+def space_factor(t_gap, sigma: float):
+    """2 Phi(t / sigma) - 1 on the signed time gap (LCV ahead > 0): grows with the longitudinal margin."""
+    return 2.0 * ndtr(np.asarray(t_gap) / sigma) - 1.0
+
+
+def _headway(x_lcv, v_lcv, x_lkv, v_lkv):
+    """Time headway of whichever vehicle is behind (bumper-to-bumper gap over its speed)."""
+    ahead = x_lcv >= x_lkv
+    gap = np.maximum(np.where(ahead, x_lcv - x_lkv, x_lkv - x_lcv) - LENGTH, 0.0)
+    return gap / np.maximum(np.where(ahead, v_lkv, v_lcv), 0.1)
+
+
+def _predict(x: float, v: float, a, t: float):
+    """Position and speed after t s of constant acceleration a (no reversing)."""
+    vt = np.maximum(v + a * t, 0.0)
+    return x + 0.5 * (v + vt) * t, vt
+
+
+def gt_payoff(a, a_f, lcv: VehicleState, lkv: VehicleState, t_lc: float, a_prev: float, p: GtParams):
+    """Eq. (17): U_total = f_w(a) ((1 - beta(q)) U_safety + beta(q) U_space + 1) - 1, predicting both
+    vehicles over the lane-change horizon ``t_lc`` with constant accelerations (LCV a, LKV a_f).
+    ``a`` and ``a_f`` may be arrays (broadcast)."""
+    xl, vl = _predict(lcv.x, lcv.vx, a, t_lc)
+    xk, vk = _predict(lkv.x, lkv.vx, a_f, t_lc)
+    u_safety = 0.5 * (safety_factor(_headway(xl, vl, xk, vk), p.sigma_h)
+                      - safety_factor(_headway(lcv.x, lcv.vx, lkv.x, lkv.vx), p.sigma_h))
+    u_space = 0.5 * (space_factor((xl - xk) / np.maximum(vk, 0.1), p.sigma_space)
+                     - space_factor((lcv.x - lkv.x) / max(lkv.vx, 0.1), p.sigma_space))
+    beta = float(ndtr((p.q - p.mu_q) / p.sigma_q))
+    f_w = np.exp(-p.w * np.square(np.asarray(a) - a_prev))
+    return f_w * ((1 - beta) * u_safety + beta * u_space + 1.0) - 1.0
+
+
+def follower_payoff(a_f, a, lcv: VehicleState, lkv: VehicleState, t_lc: float, p: GtParams):
+    """The LKV's rational reaction, as the leader models it: keep the headway safe, gently."""
+    xl, vl = _predict(lcv.x, lcv.vx, a, t_lc)
+    xk, vk = _predict(lkv.x, lkv.vx, a_f, t_lc)
+    return safety_factor(_headway(xl, vl, xk, vk), p.sigma_h) - 0.05 * np.square(a_f)
+
+
+def stackelberg(lcv: VehicleState, lkv: VehicleState, t_lc: float, a_prev: float, p: GtParams) -> tuple[float, float]:
+    """The leader's (LCV's) best a_X over the follower's (LKV's) best responses: (a*, a_f*)."""
+    a = np.asarray(p.accels)[:, None]
+    a_f = np.asarray(p.follower_accels)[None, :]
+    resp = np.argmax(follower_payoff(a_f, a, lcv, lkv, t_lc, p), axis=1)
+    af = np.asarray(p.follower_accels)[resp]
+    u = gt_payoff(a[:, 0], af, lcv, lkv, t_lc, a_prev, p)
+    best = int(np.argmax(u))
+    return float(a[best, 0]), float(af[best])
+
+
+@dataclass
+class GtDriver:
+    """Stackelberg LCV (leader) against the LKV (follower) for a_X, and a PI yaw-rate lateral controller
+    tracking a smooth lane-change profile once the predicted headway allows it (then it commits)."""
+
+    params: GtParams = field(default_factory=GtParams)
+    role: str = "lcv"
+    name: str = "gt"
+
+    def __post_init__(self) -> None:
+        if self.role != "lcv":
+            raise ValueError("the game-theory controller drives the lane-changing vehicle (role 'lcv')")
+        self.reset()
+
+    def reset(self) -> None:
+        self.a_prev = 0.0
+        self.started: float | None = None
+        self.y_start = 0.0
+        self.integral = 0.0
+        self.t_prev: float | None = None
+        self.yaw_prev: float | None = None
+
+    def decide(self, obs: Observation) -> Command:
+        p = self.params
+        lcv, lkv = obs.ego, obs.other
+        y_rem = abs(lcv.y - obs.target_y)
+        t_lc = max(y_rem * p.t_c / obs.lane_width, 0.5)
+        best_a, a_f = stackelberg(lcv, lkv, t_lc, self.a_prev, p)
+        self.a_prev = best_a
+        if self.started is None:
+            xl, vl = _predict(lcv.x, lcv.vx, best_a, t_lc)
+            xk, vk = _predict(lkv.x, lkv.vx, a_f, t_lc)
+            alongside = abs(lcv.x - lkv.x) < LENGTH
+            if not alongside and float(_headway(xl, vl, xk, vk)) >= p.h_go:
+                self.started, self.y_start = obs.t, lcv.y
+        return Command(best_a, self._lateral(obs))
+
+    def _lateral(self, obs: Observation) -> float:
+        """PI control of the yaw rate towards the reference of a quintic lane-change profile.
+
+        r_cmd = r_ref + k_yaw (yaw_ref - yaw), yaw_ref from the profile's lateral speed (plus a weak
+        pull to the profile's position against drift); a_Y = v (r_cmd + Kp e + Ki int e), e = r_cmd - r,
+        r the measured yaw rate (finite difference of the heading between decisions).
+        """
+        me, p = obs.ego, self.params
+        v = max(me.vx, 1.0)
+        yaw = math.atan2(me.vy, v)
+        dt = 0.0 if self.t_prev is None else obs.t - self.t_prev
+        r = (yaw - self.yaw_prev) / dt if dt > 0 and self.yaw_prev is not None else 0.0
+        self.t_prev, self.yaw_prev = obs.t, yaw
+        if self.started is None:
+            return 0.0
+        dy = obs.target_y - self.y_start
+        T = max(p.t_c * abs(dy) / obs.lane_width, 1e-3)
+        s = min(max((obs.t - self.started) / T, 0.0), 1.0)
+        y_ref = self.y_start + dy * (10 * s**3 - 15 * s**4 + 6 * s**5)
+        vy_ref = dy * (30 * s**2 - 60 * s**3 + 30 * s**4) / T
+        r_ref = dy * (60 * s - 180 * s**2 + 120 * s**3) / T**2 / v
+        yaw_ref = math.atan2(vy_ref + 0.5 * (y_ref - me.y), v)
+        # yaw-rate command: the profile's reference plus a heading correction; PI on the yaw-rate error
+        r_cmd = r_ref + p.k_yaw * (yaw_ref - yaw)
+        err = r_cmd - r
+        self.integral += err * dt
+        return v * (r_cmd + p.kp * err + p.ki * self.integral)
+
+
+PROFILES = {
+    # (a_X before the lane change, duration s); then 0
+    "conservative": (-1.5, 3.0),
+    "aggressive": (1.5, 3.0),
+    "constant": (0.0, 0.0),
+}
+
+
+@dataclass
+class ScriptedDriver:
+    """A fixed profile: a_X = accel for ``duration`` s, then 0.  As the LCV it changes lanes with a quintic
+    lateral profile of ``t_lc`` s starting at ``lc_start`` s (after its speed change)."""
+
+    role: str
+    accel: float = 0.0
+    duration: float = 0.0
+    lc_start: float = 1.0
+    t_lc: float = 4.0
+    name: str = "scripted"
+
+    @classmethod
+    def profile(cls, role: str, kind: str) -> "ScriptedDriver":
+        if kind not in PROFILES:
+            raise ValueError(f"scripted profile must be one of {sorted(PROFILES)}, got {kind!r}")
+        a, d = PROFILES[kind]
+        return cls(role, a, d, lc_start=min(d, 1.5))
+
+    def reset(self) -> None:
+        self.y0: float | None = None
+
+    def decide(self, obs: Observation) -> Command:
+        ax = self.accel if obs.t < self.duration else 0.0
+        if self.role == "lkv":
+            return Command(ax)
+        if self.y0 is None:
+            self.y0 = obs.ego.y
+        s = min(max((obs.t - self.lc_start) / self.t_lc, 0.0), 1.0)
+        dy = obs.target_y - self.y0
+        ay_ref = dy * (60 * s - 180 * s**2 + 120 * s**3) / self.t_lc**2 if 0 < s < 1 else 0.0
+        vy_ref = dy * (30 * s**2 - 60 * s**3 + 30 * s**4) / self.t_lc
+        return Command(ax, ay_ref + 2.0 * (vy_ref - obs.ego.vy))

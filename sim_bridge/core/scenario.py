@@ -1,0 +1,220 @@
+"""The lane-change scenario of the paper's Fig. 5 and Table I, and the loop that runs it.
+
+Road: straight, two lanes of ``lane_width``; the LKV's lane is centred on y = 0, the LCV starts in the
+lane to its left (y = lane_width) and must change into the LKV's lane.  Initial conditions come from a
+seed: nominal = Table I (X ~ U(-5, 5) m each, v_X ~ U(32.8, 47.2) km/h each, target speed = initial);
+harsh = near-collision starts (the LCV within +-1 m and +-0.5 m/s of the LKV) plus noisy sensing of the
+opponent (zero-mean Gaussian, radar-like sigmas: 0.5 m along, 0.2 m across, 0.5 m/s, 0.2 m/s; seeded).
+
+A run ends on collision, on a completed lane change that stays settled for ``settle_s``, or at
+``t_max``.  :class:`Simulation` is the in-process loop; the ROS nodes use its parts
+(:class:`Sensor`, :class:`Trace`, :func:`summarize`) and the same vehicle models and drivers.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from . import metrics
+from .drivers import Command, Driver, Observation
+from .vehicle import VehicleState, make_vehicle
+
+CONDITIONS = ("nominal", "harsh")
+KMH = 1 / 3.6
+
+
+@dataclass(frozen=True)
+class NoiseSpec:
+    sigma_x: float = 0.5
+    sigma_y: float = 0.2
+    sigma_vx: float = 0.5
+    sigma_vy: float = 0.2
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    dt: float = 0.05
+    decision_dt: float = 0.1
+    t_max: float = 20.0
+    lane_width: float = 3.5
+    settle_s: float = 1.0
+    lane_tol: float = 0.5  # m: |y - target| for "in the target lane" (footprint inside it with 0.35 m margin)
+    vehicle_model: str = "point_mass"
+    condition: str = "nominal"
+    noise: NoiseSpec = field(default_factory=NoiseSpec)
+
+    def __post_init__(self) -> None:
+        if not 0.01 - 1e-12 <= self.dt <= 0.05 + 1e-12:
+            raise ValueError(f"dt must be in [0.01, 0.05] s, got {self.dt}")
+        n = self.decision_dt / self.dt
+        if abs(n - round(n)) > 1e-9 or round(n) < 1:
+            raise ValueError(f"decision_dt ({self.decision_dt}) must be a multiple of dt ({self.dt})")
+        if self.condition not in CONDITIONS:
+            raise ValueError(f"condition must be one of {CONDITIONS}, got {self.condition!r}")
+
+    @property
+    def decision_every(self) -> int:
+        return int(round(self.decision_dt / self.dt))
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.t_max / self.dt))
+
+
+@dataclass(frozen=True)
+class InitialConditions:
+    x_lkv: float
+    v_lkv: float
+    x_lcv: float
+    v_lcv: float
+
+    def states(self, lane_width: float) -> tuple[VehicleState, VehicleState]:
+        return VehicleState(self.x_lkv, 0.0, self.v_lkv), VehicleState(self.x_lcv, lane_width, self.v_lcv)
+
+
+def initial_conditions(seed: int, condition: str = "nominal") -> InitialConditions:
+    """Table I (nominal) or a near-collision start (harsh), from ``seed``."""
+    rng = np.random.default_rng([seed, 0])
+    x_lkv, x_lcv = rng.uniform(-5, 5, 2)
+    v_lkv, v_lcv = rng.uniform(32.8 * KMH, 47.2 * KMH, 2)
+    if condition == "harsh":
+        x_lcv = x_lkv + rng.uniform(-1.0, 1.0)
+        v_lcv = v_lkv + rng.uniform(-0.5, 0.5)
+    return InitialConditions(float(x_lkv), float(v_lkv), float(x_lcv), float(v_lcv))
+
+
+class Sensor:
+    """What a driver sees of its opponent: the truth (nominal) or the truth plus seeded noise (harsh)."""
+
+    def __init__(self, seed: int, role: str, cfg: ScenarioConfig) -> None:
+        self.noisy = cfg.condition == "harsh"
+        self.n = cfg.noise
+        self.rng = np.random.default_rng([seed, 1 if role == "lkv" else 2])
+
+    def observe(self, s: VehicleState) -> VehicleState:
+        if not self.noisy:
+            return s
+        e = self.rng.normal(0.0, 1.0, 4)
+        n = self.n
+        return VehicleState(s.x + n.sigma_x * e[0], s.y + n.sigma_y * e[1], s.vx + n.sigma_vx * e[2],
+                            s.vy + n.sigma_vy * e[3], s.ax, s.ay, s.yaw)
+
+
+class Trace:
+    """Both vehicles' states and commands at every step, and the run's termination logic."""
+
+    FIELDS = ("x", "y", "vx", "vy", "ax", "ay", "yaw")
+
+    def __init__(self, cfg: ScenarioConfig, target_y: float = 0.0) -> None:
+        self.cfg, self.target_y = cfg, target_y
+        self.t: list[float] = []
+        self.rows: dict[str, list[tuple[float, ...]]] = {"lkv": [], "lcv": []}
+        self.cmds: dict[str, list[tuple[float, float]]] = {"lkv": [], "lcv": []}
+        self.collision_time: float | None = None
+        self.in_lane_since: float | None = None
+        self.end_reason: str | None = None
+
+    def add(self, t: float, lkv: VehicleState, lcv: VehicleState, cmd_lkv: Command, cmd_lcv: Command) -> str | None:
+        """Record one step; returns the end reason once the run is over."""
+        self.t.append(t)
+        for role, s in (("lkv", lkv), ("lcv", lcv)):
+            self.rows[role].append(tuple(getattr(s, f) for f in self.FIELDS))
+        self.cmds["lkv"].append((cmd_lkv.ax, cmd_lkv.ay))
+        self.cmds["lcv"].append((cmd_lcv.ax, cmd_lcv.ay))
+        if metrics.collide(lkv.x, lkv.y, lkv.yaw, lcv.x, lcv.y, lcv.yaw):
+            self.collision_time = t
+            self.end_reason = "collision"
+            return self.end_reason
+        in_lane = abs(lcv.y - self.target_y) <= self.cfg.lane_tol
+        if in_lane and self.in_lane_since is None:
+            self.in_lane_since = t
+        elif not in_lane:
+            self.in_lane_since = None
+        if self.in_lane_since is not None and t - self.in_lane_since >= self.cfg.settle_s - 1e-9:
+            self.end_reason = "completed"
+        elif t >= self.cfg.t_max - 1e-9:
+            self.end_reason = "timeout"
+        return self.end_reason
+
+    def arrays(self, role: str) -> dict[str, np.ndarray]:
+        a = np.array(self.rows[role], float).reshape(-1, len(self.FIELDS))
+        return {f: a[:, i] for i, f in enumerate(self.FIELDS)}
+
+
+def summarize(trace: Trace, meta: dict[str, Any]) -> dict[str, Any]:
+    """The per-run summary (the same fields for the batch evaluation and the ROS supervisor)."""
+    cfg = trace.cfg
+    t = np.array(trace.t)
+    A, B = trace.arrays("lkv"), trace.arrays("lcv")
+    centre = np.hypot(B["x"] - A["x"], B["y"] - A["y"])
+    ttc = [metrics.time_to_collision(A["x"][i], A["y"][i], A["vx"][i], B["x"][i], B["y"][i], B["vx"][i])
+           for i in range(len(t))]
+    m: dict[str, Any] = {"dt": cfg.dt, "min_distance": metrics.min_distance(A["x"], A["y"], A["yaw"], B["x"], B["y"], B["yaw"]),
+                         "min_ttc": float(np.min(ttc)),
+                         "mean_distance": float(centre.mean())}
+    for role, S in (("lkv", A), ("lcv", B)):
+        j = metrics.jerk(S["ax"][1:], cfg.dt)  # from the first applied acceleration (t=0 has none)
+        m[f"{role}_mean_speed"] = float(S["vx"].mean())
+        m[f"{role}_jerk_min"] = float(j.min()) if len(j) else 0.0
+        m[f"{role}_jerk_max"] = float(j.max()) if len(j) else 0.0
+        m[f"{role}_jerk_rms"] = float(np.sqrt(np.mean(j**2))) if len(j) else 0.0
+    completed = trace.end_reason == "completed"
+    final = {role: {f: float(S[f][-1]) for f in ("x", "y", "vx", "vy", "ax", "ay")} for role, S in (("lkv", A), ("lcv", B))}
+    return {
+        **meta,
+        "condition": cfg.condition,
+        "collision": trace.collision_time is not None,
+        "collision_time": trace.collision_time,
+        "lane_change_completed": completed,
+        "lane_change_time": trace.in_lane_since if completed else None,
+        "end_reason": trace.end_reason,
+        "duration": float(t[-1]) if len(t) else 0.0,
+        "steps": len(t),
+        "metrics": {k: (None if isinstance(v, float) and math.isinf(v) else v) for k, v in m.items()},
+        "final": final,
+        "scenario": {k: v for k, v in asdict(cfg).items() if k != "noise"} | {"noise": asdict(cfg.noise)},
+    }
+
+
+class Simulation:
+    """Both vehicles and both drivers in one process: decide (at the decision rate), then integrate."""
+
+    def __init__(self, lkv: Driver, lcv: Driver, ic: InitialConditions, cfg: ScenarioConfig, seed: int) -> None:
+        self.cfg, self.seed, self.ic = cfg, seed, ic
+        s_lkv, s_lcv = ic.states(cfg.lane_width)
+        self.vehicles = {"lkv": make_vehicle(cfg.vehicle_model, s_lkv), "lcv": make_vehicle(cfg.vehicle_model, s_lcv)}
+        self.drivers = {"lkv": lkv, "lcv": lcv}
+        self.v0 = {"lkv": ic.v_lkv, "lcv": ic.v_lcv}
+        self.sensors = {r: Sensor(seed, r, cfg) for r in ("lkv", "lcv")}
+        self.cmd = {"lkv": Command(0.0), "lcv": Command(0.0)}
+        for d in self.drivers.values():
+            d.reset()
+        self.k = 0
+        self.trace = Trace(cfg)
+
+    def observation(self, role: str) -> Observation:
+        other = "lcv" if role == "lkv" else "lkv"
+        return Observation(self.k * self.cfg.dt, self.vehicles[role].state,
+                           self.sensors[role].observe(self.vehicles[other].state), self.v0[role],
+                           self.cfg.lane_width, 0.0)
+
+    def step(self) -> str | None:
+        if self.k % self.cfg.decision_every == 0:
+            for role in ("lkv", "lcv"):
+                self.cmd[role] = self.drivers[role].decide(self.observation(role))
+        for role in ("lkv", "lcv"):
+            self.vehicles[role].step(self.cmd[role].ax, self.cmd[role].ay, self.cfg.dt)
+        self.k += 1
+        return self.trace.add(self.k * self.cfg.dt, self.vehicles["lkv"].state, self.vehicles["lcv"].state,
+                              self.cmd["lkv"], self.cmd["lcv"])
+
+    def run(self) -> str:
+        lkv, lcv = self.vehicles["lkv"].state, self.vehicles["lcv"].state
+        self.trace.add(0.0, lkv, lcv, self.cmd["lkv"], self.cmd["lcv"])
+        reason = None
+        while reason is None:
+            reason = self.step()
+        return reason

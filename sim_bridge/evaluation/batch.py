@@ -1,0 +1,124 @@
+"""Monte Carlo evaluation of decision-maker pairs (the paper's Sec. IV-C, Tables II-III).
+
+Every pair and condition runs the same seeds.  Drivers are named ``sdp`` (optionally ``sdp:aggressive``
+or ``sdp:conservative``, or ``sdp:/path/policy.npz``), ``idm`` (LKV), ``gt`` (LCV) and
+``scripted:conservative|aggressive|constant``.  Runs are spread over worker processes.
+"""
+from __future__ import annotations
+
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from functools import lru_cache
+from typing import Any, Iterable
+
+import numpy as np
+from tqdm import tqdm
+
+from policy_tools import load_policy
+from policy_tools.defaults import default_policy
+
+from ..core import metrics
+from ..core.drivers import GtDriver, IdmDriver, ScriptedDriver, SdpDriver
+from ..core.scenario import ScenarioConfig, Simulation, initial_conditions, summarize
+
+LKV_CHOICES = ("idm", "sdp", "scripted")
+LCV_CHOICES = ("gt", "sdp", "scripted")
+
+
+@lru_cache(maxsize=16)
+def _policy(role: str, spec: str):
+    if spec.endswith(".npz"):
+        return load_policy(spec)
+    return load_policy(default_policy(role, spec, progress=False))
+
+
+def make_driver(role: str, name: str, lookup: str = "linear"):
+    """A driver from its name (see the module docstring)."""
+    kind, _, arg = name.partition(":")
+    if kind == "sdp":
+        pol = _policy(role, arg)
+        pol.lookup = lookup
+        return SdpDriver(pol, role)
+    if kind == "idm":
+        return IdmDriver(role=role)
+    if kind == "gt":
+        return GtDriver(role=role)
+    if kind == "scripted":
+        return ScriptedDriver.profile(role, arg or "constant")
+    raise ValueError(f"unknown decision-maker {name!r} for the {role.upper()} (choose sdp, idm, gt or scripted)")
+
+
+def run_one(lkv: str, lcv: str, seed: int, cfg: ScenarioConfig, keep_trace: bool = False) -> dict[str, Any]:
+    sim = Simulation(make_driver("lkv", lkv), make_driver("lcv", lcv), initial_conditions(seed, cfg.condition), cfg, seed)
+    sim.run()
+    out = summarize(sim.trace, {"seed": seed, "models": {"lkv": lkv, "lcv": lcv},
+                                "initial": vars(sim.ic)})
+    if keep_trace:
+        out["trace"] = {"t": np.array(sim.trace.t), "lkv": sim.trace.arrays("lkv"), "lcv": sim.trace.arrays("lcv"),
+                        "cmd_lkv": np.array(sim.trace.cmds["lkv"]), "cmd_lcv": np.array(sim.trace.cmds["lcv"])}
+    return out
+
+
+def _chunk(args: tuple[str, str, list[int], ScenarioConfig]) -> list[dict[str, Any]]:
+    lkv, lcv, seeds, cfg = args
+    return [run_one(lkv, lcv, s, cfg) for s in seeds]
+
+
+def run_batch(pairs: Iterable[tuple[str, str]], conditions: Iterable[str], runs: int, seed: int,
+              cfg: ScenarioConfig = ScenarioConfig(), workers: int | None = None, progress: bool = True
+              ) -> dict[tuple[str, str, str], list[dict[str, Any]]]:
+    """All runs of every (pair, condition); the same seeds ``seed .. seed + runs - 1`` for each."""
+    pairs, conditions = list(pairs), list(conditions)
+    for lkv, lcv in pairs:  # resolve (and solve, if needed) the policies once, before forking
+        make_driver("lkv", lkv), make_driver("lcv", lcv)
+    workers = workers or min(2, os.cpu_count() or 1)
+    chunk = max(1, min(50, runs // (4 * workers) or 1))
+    jobs, keys = [], []
+    for lkv, lcv in pairs:
+        for cond in conditions:
+            c = replace(cfg, condition=cond)
+            for s0 in range(seed, seed + runs, chunk):
+                jobs.append((lkv, lcv, list(range(s0, min(s0 + chunk, seed + runs))), c))
+                keys.append((lkv, lcv, cond))
+    out: dict[tuple[str, str, str], list[dict[str, Any]]] = {(a, b, c): [] for a, b in pairs for c in conditions}
+    bar = tqdm(total=len(pairs) * len(conditions) * runs, desc="evaluate", unit="run", disable=not progress)
+    if workers == 1:
+        results = map(_chunk, jobs)
+    else:
+        pool = ProcessPoolExecutor(workers)
+        results = pool.map(_chunk, jobs)
+    try:
+        for key, res in zip(keys, results):
+            out[key] += res
+            bar.update(len(res))
+    finally:
+        bar.close()
+        if workers != 1:
+            pool.shutdown()
+    return out
+
+
+def aggregate(lkv: str, lcv: str, condition: str, runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """One results.csv row: collision rate with its 95 % Wilson interval, means, jerk extremes."""
+    n = len(runs)
+    k = sum(r["collision"] for r in runs)
+    lo, hi = metrics.wilson_interval(k, n)
+    M = {key: np.array([r["metrics"][key] if r["metrics"][key] is not None else np.nan for r in runs], float)
+         for key in runs[0]["metrics"]}
+    row: dict[str, Any] = {"lkv": lkv, "lcv": lcv, "condition": condition, "runs": n, "collisions": k,
+                           "collision_rate": k / n, "collision_ci_low": lo, "collision_ci_high": hi}
+    for role in ("lkv", "lcv"):
+        m, a, b = metrics.mean_ci(M[f"{role}_mean_speed"])
+        row.update({f"{role}_mean_speed": m, f"{role}_mean_speed_ci_low": a, f"{role}_mean_speed_ci_high": b})
+        row[f"{role}_jerk_min"] = float(np.nanmin(M[f"{role}_jerk_min"]))
+        row[f"{role}_jerk_max"] = float(np.nanmax(M[f"{role}_jerk_max"]))
+        row[f"{role}_jerk_rms"] = float(np.sqrt(np.nanmean(M[f"{role}_jerk_rms"] ** 2)))
+    m, a, b = metrics.mean_ci(M["mean_distance"])
+    row.update({"mean_distance": m, "mean_distance_ci_low": a, "mean_distance_ci_high": b})
+    row["min_distance"] = float(np.nanmin(M["min_distance"]))
+    row["lane_change_rate"] = sum(r["lane_change_completed"] for r in runs) / n
+    lct = [r["lane_change_time"] for r in runs if r["lane_change_time"] is not None]
+    row["lane_change_time"] = float(np.mean(lct)) if lct else float("nan")
+    row["dt"] = runs[0]["metrics"]["dt"]
+    return row

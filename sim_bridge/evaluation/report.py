@@ -1,0 +1,151 @@
+"""Evaluation outputs: ``results.csv``, the paper-style ``table3.md`` and figures in the style of
+Figs. 6-13 (trajectories and velocity profiles, jerk scatter with collision-rate bars, character sweeps)."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+COLUMNS = ("lkv", "lcv", "condition", "runs", "collisions", "collision_rate", "collision_ci_low", "collision_ci_high",
+           "lkv_mean_speed", "lcv_mean_speed", "lkv_jerk_min", "lkv_jerk_max", "lcv_jerk_min", "lcv_jerk_max",
+           "lkv_jerk_rms", "lcv_jerk_rms", "mean_distance", "lane_change_rate", "dt",
+           "lkv_mean_speed_ci_low", "lkv_mean_speed_ci_high", "lcv_mean_speed_ci_low", "lcv_mean_speed_ci_high",
+           "mean_distance_ci_low", "mean_distance_ci_high", "min_distance", "lane_change_time")
+
+# the paper's Table III and Figs. 12-13 (collision rates in %, nominal unless noted)
+PAPER = {
+    ("sdp", "sdp"): {"speed": "10.86 / 11.56", "jerk_min": "-26.97 / -19.98", "jerk_max": "23.63 / 22.21",
+                     "collision": "0", "distance": "21.09"},
+    ("idm", "gt"): {"speed": "10.70 / 10.92", "jerk_min": "-50.75 / -100", "jerk_max": "51.34 / 100",
+                    "collision": "61", "distance": "11.64"},
+    ("idm", "sdp"): {"collision": "37.6 (harsh: +27.6)"},
+    ("sdp", "gt"): {"collision": "6.6 (harsh: +15.3)"},
+}
+
+
+def write_csv(rows: list[dict[str, Any]], path: Path) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+
+
+def table3(rows: list[dict[str, Any]]) -> str:
+    """Markdown in the layout of the paper's Table III, one column per pair and condition."""
+    head = ["", *[f"{r['lkv'].upper()} / {r['lcv'].upper()} ({r['condition']})" for r in rows]]
+    def f(v: float, d: int = 2) -> str:
+        return "nan" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{d}f}"
+    lines = [
+        ["Average of velocity [m/s] (LKV / LCV)", *[f"{f(r['lkv_mean_speed'])} / {f(r['lcv_mean_speed'])}" for r in rows]],
+        ["Minimum of longitudinal jerk [m/s³]", *[f"{f(r['lkv_jerk_min'])} / {f(r['lcv_jerk_min'])}" for r in rows]],
+        ["Maximum of longitudinal jerk [m/s³]", *[f"{f(r['lkv_jerk_max'])} / {f(r['lcv_jerk_max'])}" for r in rows]],
+        ["RMS longitudinal jerk [m/s³]", *[f"{f(r['lkv_jerk_rms'])} / {f(r['lcv_jerk_rms'])}" for r in rows]],
+        ["Collision rate [%] (95 % CI)", *[f"{100 * r['collision_rate']:.1f} ({100 * r['collision_ci_low']:.1f}-"
+                                           f"{100 * r['collision_ci_high']:.1f})" for r in rows]],
+        ["Average of distance [m]", *[f(r["mean_distance"]) for r in rows]],
+        ["Lane change completed [%]", *[f"{100 * r['lane_change_rate']:.1f}" for r in rows]],
+        ["Runs", *[str(r["runs"]) for r in rows]],
+    ]
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    out += ["| " + " | ".join(line) + " |" for line in lines]
+    dt = rows[0]["dt"] if rows else 0
+    out.append("")
+    out.append(f"Jerk is the finite difference of the applied longitudinal acceleration at the simulation step "
+               f"dt = {dt} s (its extremes scale with 1/dt).")
+    return "\n".join(out) + "\n"
+
+
+def write_summary(run: dict[str, Any], folder: Path) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "summary.json"
+    clean = {k: v for k, v in run.items() if k != "trace"}
+    path.write_text(json.dumps(clean, indent=2, sort_keys=True))
+    return path
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_run(run: dict[str, Any], png: Path, title: str) -> None:
+    """Figs. 6-9 style: (a) the two vehicles' paths over time, (b) velocity profiles."""
+    plt = _plt()
+    tr = run["trace"]
+    t = tr["t"]
+    fig, (a, b) = plt.subplots(2, 1, figsize=(7, 6))
+    for role, c in (("lkv", "tab:blue"), ("lcv", "tab:red")):
+        S = tr[role]
+        a.plot(S["x"], S["y"], color=c, label=role.upper())
+        for i in range(0, len(t), max(1, len(t) // 8)):
+            a.plot(S["x"][i], S["y"][i], "s", color=c, ms=5)
+            a.annotate(f"{t[i]:.0f}s", (S["x"][i], S["y"][i]), fontsize=7, color=c)
+        b.plot(t, S["vx"] * 3.6, color=c, label=role.upper())
+    a.axhline(1.75, color="gray", ls="--", lw=0.8)
+    a.set_xlabel("X [m]")
+    a.set_ylabel("Y [m]")
+    a.legend()
+    a.set_title(title)
+    b.set_xlabel("time [s]")
+    b.set_ylabel("velocity [km/h]")
+    b.legend()
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
+def plot_safety_comfort(rows: list[dict[str, Any]], jerks: dict[str, dict[str, np.ndarray]], png: Path) -> None:
+    """Figs. 12-13 style: collision-rate bars per pair and condition, jerk samples with min/max lines."""
+    plt = _plt()
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2))
+    labels = [f"{r['lkv']}/{r['lcv']}\n{r['condition']}" for r in rows]
+    a.bar(range(len(rows)), [100 * r["collision_rate"] for r in rows],
+          yerr=[[100 * (r["collision_rate"] - r["collision_ci_low"]) for r in rows],
+                [100 * (r["collision_ci_high"] - r["collision_rate"]) for r in rows]], capsize=3,
+          color=["tab:gray" if r["condition"] == "harsh" else "tab:blue" for r in rows])
+    a.set_xticks(range(len(rows)), labels, fontsize=8)
+    a.set_ylabel("collision rate [%]")
+    a.set_title("(a) safety")
+    rng = np.random.default_rng(0)
+    pos = 0
+    ticks = []
+    for key, roles in jerks.items():
+        for role, vals in roles.items():
+            x = pos + rng.uniform(-0.25, 0.25, len(vals))
+            b.plot(x, vals, "o", ms=2, alpha=0.3, color="tab:blue" if role == "lkv" else "tab:red")
+            if len(vals):
+                b.hlines([vals.min(), vals.max()], pos - 0.35, pos + 0.35, color="k")
+            ticks.append((pos, f"{key}\n{role.upper()}"))
+            pos += 1
+    b.set_xticks([p for p, _ in ticks], [s for _, s in ticks], fontsize=7)
+    b.set_ylabel("per-run min / max longitudinal jerk [m/s³]")
+    b.set_title(f"(b) comfort (nominal, dt = {rows[0]['dt']} s)")
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
+def plot_sweep(curves: dict[float, dict[str, np.ndarray]], role: str, png: Path, weight: str) -> None:
+    """Figs. 10-11 style: the swept vehicle's velocity profile for each character weight."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    cmap = plt.get_cmap("coolwarm")
+    keys = sorted(curves)
+    for n, w in enumerate(keys):
+        c = curves[w]
+        ax.plot(c["t"], c["v"] * 3.6, color=cmap(n / max(len(keys) - 1, 1)), label=f"{weight} = {w:g}")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel(f"{role.upper()} velocity [km/h]")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
