@@ -109,8 +109,8 @@ def plot_safety_comfort(rows: list[dict[str, Any]], jerks: dict[str, dict[str, n
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2))
     labels = [f"{r['lkv']}/{r['lcv']}\n{r['condition']}" for r in rows]
     a.bar(range(len(rows)), [100 * r["collision_rate"] for r in rows],
-          yerr=[[100 * (r["collision_rate"] - r["collision_ci_low"]) for r in rows],
-                [100 * (r["collision_ci_high"] - r["collision_rate"]) for r in rows]], capsize=3,
+          yerr=[[max(0.0, 100 * (r["collision_rate"] - r["collision_ci_low"])) for r in rows],
+                [max(0.0, 100 * (r["collision_ci_high"] - r["collision_rate"])) for r in rows]], capsize=3,
           color=["tab:gray" if r["condition"] == "harsh" else "tab:blue" for r in rows])
     a.set_xticks(range(len(rows)), labels, fontsize=8)
     a.set_ylabel("collision rate [%]")

@@ -1,0 +1,119 @@
+"""Simulation-core models against hand-worked numbers (IDM, GT payoff, collisions, jerk, eq. 5)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from policy_tools.mdp import next_state
+from sim_bridge.core import metrics
+from sim_bridge.core.drivers import (GtDriver, GtParams, IdmDriver, IdmParams, Observation, ScriptedDriver,
+                                     gt_payoff, idm_acceleration, relative_state)
+from sim_bridge.core.scenario import ScenarioConfig, Simulation, initial_conditions
+from sim_bridge.core.vehicle import PointMass, SingleTrack, VehicleState
+
+
+def test_idm_by_hand():
+    # v 10, v0 12, gap 20 m, closing 2 m/s; a 4, b 1.67, T 1.6 s, s0 2 m, delta 4
+    # s* = 2 + 16 + 10*2 / (2 sqrt(6.68)) = 21.86913; a = 4 (1 - 0.482253 - (21.86913/20)^2) = -2.71160
+    assert idm_acceleration(10.0, 12.0, 20.0, 2.0, IdmParams()) == pytest.approx(-2.71160, abs=1e-4)
+    assert idm_acceleration(10.0, 12.0, None, 0.0, IdmParams()) == pytest.approx(4 * (1 - (10 / 12) ** 4))
+
+
+def test_idm_sees_the_lcv_only_once_it_enters_the_lane():
+    d = IdmDriver()
+    me = VehicleState(0.0, 0.0, 10.0)
+    beside_far = Observation(0.0, me, VehicleState(8.0, 3.5, 10.0), 10.0, 3.5, 0.0)
+    entering = Observation(0.0, me, VehicleState(8.0, 2.0, 10.0), 10.0, 3.5, 0.0)
+    assert d.decide(beside_far).ax == pytest.approx(0.0)  # at its target speed, free road
+    assert d.decide(entering).ax < -1.0  # 3.5 m gap: brakes
+
+
+def test_gt_payoff_by_hand():
+    lcv, lkv = VehicleState(10.0, 3.5, 12.0), VehicleState(0.0, 0.0, 10.0)
+    # after 3 s: LCV x 50.5 v 15, LKV x 30 v 10; headway 16/10 = 1.6 s -> SF 0.177779; now 5.5/10 -> -0.800576
+    # space: t 2.05 -> 0.959636, now 1.0 -> 0.682689; beta(0.5) = 0.5; f_w = exp(-0.1)
+    u_safety = 0.5 * (0.177779 + 0.800576)
+    u_space = 0.5 * (0.959636 - 0.682689)
+    expected = math.exp(-0.1) * (0.5 * u_safety + 0.5 * u_space + 1) - 1
+    assert float(gt_payoff(1.0, 0.0, lcv, lkv, 3.0, 0.0, GtParams())) == pytest.approx(expected, abs=1e-5)
+    assert expected == pytest.approx(0.18880, abs=1e-4)
+
+
+def test_gt_lcv_changes_lanes_on_an_empty_road():
+    sim = Simulation(ScriptedDriver("lkv"), GtDriver(), initial_conditions(0), ScenarioConfig(), 0)
+    sim.vehicles["lkv"].state = VehicleState(-200.0, 0.0, 10.0)  # far behind: no interaction
+    assert sim.run() == "completed"
+    y = sim.trace.arrays("lcv")["y"]
+    assert y.min() > -0.35  # no large overshoot into the next lane
+
+
+@pytest.mark.parametrize("dx,dy,yaw,hit", [
+    (4.5, 0.0, 0.0, True),  # touching end to end counts
+    (4.501, 0.0, 0.0, False),
+    (0.0, 1.8, 0.0, True),  # touching side by side
+    (3.0, 1.0, 0.0, True),
+    (3.2, 0.0, math.pi / 2, False),  # rotated 90 degrees: x extent 0.9, gap 0.05
+    (3.1, 0.0, math.pi / 2, True),
+    (4.40, 0.0, math.pi / 4, True),  # 45 degrees: a corner reaches 2.25 + 3.15 cos 45 = 4.477
+    (4.55, 0.0, math.pi / 4, False),
+])
+def test_collision_separating_axes(dx, dy, yaw, hit):
+    a = metrics.footprint(0.0, 0.0, 0.0)
+    b = metrics.footprint(dx, dy, yaw)
+    assert metrics.overlap(a, b) is hit
+    assert metrics.collide(0.0, 0.0, 0.0, dx, dy, yaw) is hit
+
+
+def test_distance_and_time_to_collision():
+    a = metrics.footprint(0.0, 0.0, 0.0)
+    assert metrics.distance(a, metrics.footprint(5.5, 0.0, 0.0)) == pytest.approx(1.0)
+    assert metrics.distance(a, metrics.footprint(0.0, 3.8, 0.0)) == pytest.approx(2.0)
+    assert metrics.distance(a, metrics.footprint(5.5, 3.8, 0.0)) == pytest.approx(math.hypot(1.0, 2.0))
+    # 10 m gap (14.5 m centres), closing at 2 m/s -> 5 s; not closing -> inf; other lane -> inf
+    assert metrics.time_to_collision(0, 0, 12, 14.5, 0, 10) == pytest.approx(5.0)
+    assert metrics.time_to_collision(0, 0, 10, 14.5, 0, 12) == math.inf
+    assert metrics.time_to_collision(0, 0, 12, 14.5, 3.5, 10) == math.inf
+    xs = np.array([20.0, 8.0, 5.5, 9.0])
+    z = np.zeros(4)
+    assert metrics.min_distance(z, z, z, xs, z, z) == pytest.approx(1.0)
+
+
+def test_jerk_of_a_known_profile():
+    assert metrics.jerk([0.0, 1.0, 2.0, 2.0, 0.0], 0.05) == pytest.approx([20.0, 20.0, 0.0, -40.0])
+
+
+def test_wilson_interval():
+    lo, hi = metrics.wilson_interval(0, 1000)
+    assert lo == pytest.approx(0.0, abs=1e-12) and hi == pytest.approx(0.00383, abs=1e-5)
+    lo, hi = metrics.wilson_interval(500, 1000)
+    assert lo == pytest.approx(0.4691, abs=1e-4) and hi == pytest.approx(0.5309, abs=1e-4)
+
+
+def test_point_mass_reproduces_eq5_to_machine_precision():
+    rng = np.random.default_rng(3)
+    dt = 0.5
+    lkv, lcv = PointMass(VehicleState(0.0, 0.0, 10.0)), PointMass(VehicleState(3.0, 3.5, 11.0))
+    v0 = 10.0
+    s = relative_state("lkv", Observation(0, lkv.state, lcv.state, v0, 3.5, 0.0))
+    for _ in range(20):
+        a_lkv, a_lcv_x, a_lcv_y = rng.uniform(-2, 2, 3)
+        lkv.step(a_lkv, 0.0, dt)
+        lcv.step(a_lcv_x, a_lcv_y, dt)
+        s = np.array(next_state(*s, a_lcv_x, a_lcv_y, a_lkv, a_lkv, dt))
+        sim_s = relative_state("lkv", Observation(0, lkv.state, lcv.state, v0, 3.5, 0.0))
+        assert np.max(np.abs(sim_s - s)) < 1e-12
+
+
+def test_single_track_follows_commands_within_limits():
+    v = SingleTrack(VehicleState(0.0, 3.5, 12.0), "st")
+    states = []
+    for k in range(200):  # 10 s at 0.05: accelerate 1 m/s^2 for 2 s, then a lateral manoeuvre to y = 0
+        t = k * 0.05
+        ay = -0.8 if 2.0 <= t < 3.5 else (0.8 if 3.5 <= t < 5.0 else 0.0)
+        states.append(v.step(1.0 if t < 2.0 else 0.0, ay, 0.05))
+    assert states[39].vx == pytest.approx(12.0 + 2.0 - 0.2, abs=0.15)  # lagged by tau = 0.2 s
+    # the lateral command integrates to a 1.8 m shift (0.8 m/s^2 for 1.5 s each way) and no lateral speed
+    assert states[-1].y == pytest.approx(3.5 - 1.8, abs=0.15) and abs(states[-1].vy) < 0.1
+    assert abs(v.x[2]) <= v.p.steering.max + 1e-9
