@@ -6,6 +6,8 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 export NUMBA_CACHE_DIR ?= $(CURDIR)/.cache/numba
+# solved default policies are cached here (policy_tools.defaults)
+export LANE_CHANGE_CACHE ?= $(CURDIR)/.cache/policies
 
 .PHONY: venv demo test bench tpms check-tpms clean
 

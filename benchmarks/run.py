@@ -1,0 +1,161 @@
+"""``make bench``: solver, look-up and evaluation benchmarks, reported as ratios against baselines
+measured in the same run (no timing is asserted anywhere).
+
+1. the default LKV and LCV MDPs (about 1.3 M states each): states, actions, iterations, wall time, peak
+   memory (each solve in its own process);
+2. the fast solver against the straightforward reference implementation and against pymdptoolbox's
+   PolicyIteration on grids they can hold, checking that the policies agree;
+3. one policy query (nearest and linear) against scipy's RegularGridInterpolator;
+4. the Monte Carlo evaluation: runs per second for one test pair and for the whole Table III.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+import timeit
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "benchmarks" / "results.md"
+
+
+def _solve_in_child(role: str) -> dict:
+    code = f"""
+import json, time
+from policy_tools.defaults import config_path, tpm_path
+from policy_tools.mdp import MDPConfig
+from policy_tools.tpm import TPM
+from policy_tools.solver import policy_iteration
+cfg = MDPConfig.load(config_path({role!r})); tpm = TPM.load(tpm_path({role!r}))
+policy_iteration(MDPConfig.from_dict({{**cfg.to_dict(), 'grid': {{'x_rel': [-4, 4, 3], 'y_rel': [0, 1, 2], 'vx_rel': [-1, 1, 5], 'vy_rel': cfg.to_dict()['grid']['vy_rel'], 'v_int': [-1, 1, 3]}}}}), tpm, progress=False)  # compile
+t = time.perf_counter(); r = policy_iteration(cfg, tpm, progress=False); wall = time.perf_counter() - t
+print(json.dumps({{'states': cfg.n_states, 'actions': len(cfg.action_values), 'outcomes': tpm.n_outcomes,
+                  'iterations': len(r.report['iterations']), 'wall_s': wall, 'converged': r.report['converged'],
+                  'changes': [i['policy_changes'] for i in r.report['iterations']]}}))
+"""
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    _, status, usage = os.wait4(proc.pid, 0)
+    out = json.loads(proc.stdout.read().strip().splitlines()[-1])
+    out["peak_mb"] = usage.ru_maxrss / 1024
+    return out
+
+
+def bench_default_solves(lines: list[str]) -> None:
+    lines += ["## Default MDPs (policy iteration, 2 cores)", "",
+              "| role | states | actions | opponent outcomes | iterations | wall s | peak MB | policy changes per iteration |",
+              "|---|---|---|---|---|---|---|---|"]
+    for role in ("lkv", "lcv"):
+        r = _solve_in_child(role)
+        lines.append(f"| {role.upper()} | {r['states']:,} | {r['actions']} | {r['outcomes']} | {r['iterations']} | "
+                     f"{r['wall_s']:.1f} | {r['peak_mb']:.0f} | {r['changes']} |")
+        print(lines[-1], flush=True)
+    lines.append("")
+
+
+def _small(role: str, grid: dict):
+    from policy_tools.defaults import config_path, tpm_path
+    from policy_tools.mdp import MDPConfig
+    from policy_tools.tpm import TPM
+
+    d = MDPConfig.load(config_path(role)).to_dict()
+    d["grid"] = grid
+    return MDPConfig.from_dict(d), TPM.load(tpm_path(role))
+
+
+def bench_baselines(lines: list[str]) -> None:
+    import mdptoolbox.mdp
+
+    from policy_tools import reference
+    from policy_tools.solver import policy_iteration
+
+    lines += ["## Against baselines on grids they can hold", "",
+              "| grid | solver | wall s | ratio to fast solver | policy agreement |", "|---|---|---|---|---|"]
+    # (a) the straightforward reference: explicit sparse matrices + sparse direct solves
+    cfg, tpm = _small("lkv", {"x_rel": [-40, 40, 11], "y_rel": [-0.5, 4.5, 6], "vx_rel": [-3, 3, 13],
+                              "vy_rel": [-0.75, 0.75, 5], "v_int": [-7, 7, 5]})
+    t = time.perf_counter(); fast = policy_iteration(cfg, tpm, progress=False); t_fast = time.perf_counter() - t
+    t = time.perf_counter(); pol_ref, _, _ = reference.policy_iteration(cfg, tpm); t_ref = time.perf_counter() - t
+    agree = float(np.mean(fast.policy.ravel() == pol_ref))
+    name = f"LKV {cfg.n_states:,} states"
+    lines.append(f"| {name} | fast (this project) | {t_fast:.2f} | 1.0 | - |")
+    lines.append(f"| {name} | reference (sparse matrices, spsolve) | {t_ref:.2f} | {t_ref / t_fast:.1f} | {agree:.4f} |")
+    print(lines[-1], flush=True)
+    # (b) pymdptoolbox: it densifies P, so only a few thousand states fit
+    cfg, tpm = _small("lkv", {"x_rel": [-40, 40, 9], "y_rel": [-0.5, 4.5, 3], "vx_rel": [-2, 2, 9],
+                              "vy_rel": [-0.375, 0.375, 3], "v_int": [-7, 7, 3]})
+    t = time.perf_counter(); fast = policy_iteration(cfg, tpm, progress=False); t_fast = time.perf_counter() - t
+    P, R = reference.mdptoolbox_inputs(cfg, tpm)
+    t = time.perf_counter()
+    pi = mdptoolbox.mdp.PolicyIteration([p.toarray() for p in P], R, cfg.gamma, max_iter=1000)
+    pi.run()
+    t_tb = time.perf_counter() - t
+    agree = float(np.mean(fast.policy.ravel() == np.asarray(pi.policy)))
+    name = f"LKV {cfg.n_states:,} states"
+    lines.append(f"| {name} | fast (this project) | {t_fast:.3f} | 1.0 | - |")
+    lines.append(f"| {name} | pymdptoolbox PolicyIteration | {t_tb:.3f} | {t_tb / max(t_fast, 1e-9):.1f} | {agree:.4f} |")
+    print(lines[-1], flush=True)
+    lines.append("")
+
+
+def bench_lookup(lines: list[str]) -> None:
+    from scipy.interpolate import RegularGridInterpolator
+
+    from policy_tools import load_policy
+    from policy_tools.defaults import default_policy
+
+    p = load_policy(default_policy("lkv", progress=False))
+    s = np.array([3.3, 2.1, -0.7, -0.4, 0.6])
+    p.action(s)
+    lines += ["## One policy query (default LKV policy, 1.28 M-state table)", "",
+              "| method | us per query | ratio to scipy |", "|---|---|---|"]
+    rgi = RegularGridInterpolator([a.values for a in p.cfg.state_axes], p.action_values[p.table, 0], method="linear")
+    n = 20000
+    t_scipy = timeit.timeit(lambda: rgi(s), number=2000) / 2000 * 1e6
+    for mode in ("nearest", "linear"):
+        p.lookup = mode
+        t = timeit.timeit(lambda: p.action(s), number=n) / n * 1e6
+        lines.append(f"| Policy.action ({mode}) | {t:.2f} | {t / t_scipy:.3f} |")
+    lines.append(f"| scipy RegularGridInterpolator (linear) | {t_scipy:.1f} | 1.0 |")
+    print("\n".join(lines[-3:]), flush=True)
+    lines.append("")
+
+
+def bench_evaluation(lines: list[str]) -> None:
+    from sim_bridge.core.scenario import ScenarioConfig
+    from sim_bridge.evaluation.batch import run_batch, run_one
+
+    run_one("sdp", "sdp", 0, ScenarioConfig())
+    lines += ["## Monte Carlo evaluation (2 worker processes)", "", "| job | runs | wall s | runs/s |", "|---|---|---|---|"]
+    t = time.perf_counter()
+    for s in range(200):
+        run_one("sdp", "sdp", s, ScenarioConfig())
+    w1 = time.perf_counter() - t
+    lines.append(f"| SDP/SDP nominal, one process (baseline) | 200 | {w1:.1f} | {200 / w1:.0f} |")
+    t = time.perf_counter()
+    run_batch([("sdp", "sdp")], ["nominal"], 1000, 0, progress=False)
+    w = time.perf_counter() - t
+    lines.append(f"| SDP/SDP nominal | 1000 | {w:.1f} | {1000 / w:.0f} ({1000 / w / (200 / w1):.2f}x the baseline) |")
+    t = time.perf_counter()
+    run_batch([("idm", "gt"), ("idm", "sdp"), ("sdp", "gt"), ("sdp", "sdp")], ["nominal", "harsh"], 1000, 0, progress=False)
+    w = time.perf_counter() - t
+    lines.append(f"| whole Table III (4 pairs x 2 conditions) | 8000 | {w:.1f} | {8000 / w:.0f} |")
+    print("\n".join(lines[-3:]), flush=True)
+    lines.append("")
+
+
+def main() -> int:
+    lines = ["# Benchmarks", "", f"Measured {time.strftime('%Y-%m-%d')} on {os.cpu_count()} cores.", ""]
+    for bench in (bench_default_solves, bench_baselines, bench_lookup, bench_evaluation):
+        bench(lines)
+    OUT.write_text("\n".join(lines) + "\n")
+    print(f"wrote {OUT}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
