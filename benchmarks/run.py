@@ -87,7 +87,7 @@ def bench_baselines(lines: list[str]) -> None:
     print(lines[-1], flush=True)
     # (b) pymdptoolbox: it densifies P, so only a few thousand states fit
     cfg, tpm = _small("lkv", {"x_rel": [-40, 40, 9], "y_rel": [-0.5, 4.5, 3], "vx_rel": [-2, 2, 9],
-                              "vy_rel": [-0.375, 0.375, 3], "v_int": [-7, 7, 3]})
+                              "vy_rel": [-0.375, 0.375, 3], "v_int": [-7, 7, 7]})
     t = time.perf_counter(); fast = policy_iteration(cfg, tpm, progress=False); t_fast = time.perf_counter() - t
     P, R = reference.mdptoolbox_inputs(cfg, tpm)
     t = time.perf_counter()

@@ -150,17 +150,13 @@ def _xy_corners(T_ix0, T_wx1, T_iy0, T_wy1, i, j, k, l, xi, yj, wc):
 
 
 @nb.njit(parallel=True, cache=True, fastmath=True)
-def _backup(VI, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, act_ax, act_ay, w_ax, w_ay,
-            sup_n, sup_w, sup_p, g_state, g_act, gamma, policy, improve, tie_tol, out_v, out_pol):
-    """One Bellman backup over the whole grid.
-
-    improve=False: out_v = P_pi J, the expected (interpolated) J of the next state under ``policy``.
-    improve=True: out_v = min_a Q(s, a) and out_pol = its action; ties (within a relative ``tie_tol``)
-    keep the current ``policy``, so policy iteration cannot cycle between equal actions.
+def _improve(VI, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, act_ax, act_ay, w_ax, w_ay,
+             sup_n, sup_w, sup_p, g_state, g_act, gamma, policy, tie_tol, out_v, out_pol):
+    """Greedy backup: out_v = min_a Q(s, a) and out_pol = its action; ties (within a relative
+    ``tie_tol``) keep the current ``policy``, so policy iteration cannot cycle between equal actions.
 
     The innermost loop runs over v_int (the last, contiguous axis) for one action at a time, so it
-    vectorises: improving visits every action over the whole v_int row; evaluating visits the runs of
-    equal actions along the row, so each state is computed once.
+    vectorises.
     """
     NX, NY, NV, NVY, NI = policy.shape
     n_act = act_ax.shape[0]
@@ -176,42 +172,14 @@ def _backup(VI, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, 
             for k in range(NV):
                 ns = sup_n[i, j, k]
                 for l in range(NVY):
-                    # the (at most 4) X'/Y' corners with non-zero weight
-                    nc = 0
-                    for ci in range(2):
-                        wi = T_wx1[i, k] if ci else 1.0 - T_wx1[i, k]
-                        if wi == 0.0:
-                            continue
-                        for cj in range(2):
-                            wj = T_wy1[j, l] if cj else 1.0 - T_wy1[j, l]
-                            if wj == 0.0:
-                                continue
-                            xi[nc] = T_ix0[i, k] + ci
-                            yj[nc] = T_iy0[j, l] + cj
-                            wc[nc] = wi * wj
-                            nc += 1
+                    nc = _xy_corners(T_ix0, T_wx1, T_iy0, T_wy1, i, j, k, l, xi, yj, wc)
                     pol = policy[i, j, k, l]
                     for m in range(NI):
                         best[m] = np.inf
-                    run = 0
-                    m0 = 0
-                    while True:
-                        if improve:
-                            if run == n_act:
-                                break
-                            a = run
-                            m1 = NI
-                        else:
-                            if m0 == NI:
-                                break
-                            a = pol[m0]
-                            m1 = m0 + 1
-                            while m1 < NI and pol[m1] == a:
-                                m1 += 1
-                        run += 1
+                    for a in range(n_act):
                         axi = act_ax[a]
                         ayi = act_ay[a]
-                        for m in range(m0, m1):
+                        for m in range(NI):
                             acc[m] = 0.0
                         for t in range(ns):
                             w = sup_w[i, j, k, t]
@@ -233,13 +201,8 @@ def _backup(VI, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, 
                                     for c in range(nc):
                                         coef = pw * wc[c]
                                         row = VI[axi, xi[c], yj[c], k0 + ck, l0 + cl]
-                                        for m in range(m0, m1):
+                                        for m in range(NI):
                                             acc[m] += coef * row[m]
-                        if not improve:
-                            for m in range(m0, m1):
-                                out_v[i, j, k, l, m] = acc[m]
-                            m0 = m1
-                            continue
                         for m in range(NI):
                             q = g_state[i, j, m] + g_act[a] + gamma * acc[m]
                             if a == pol[m]:
@@ -247,14 +210,13 @@ def _backup(VI, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, 
                             if q < best[m]:
                                 best[m] = q
                                 best_a[m] = a
-                    if improve:
-                        for m in range(NI):
-                            if best[m] < cur_q[m] - tie_tol * (abs(cur_q[m]) + 1.0):
-                                out_v[i, j, k, l, m] = best[m]
-                                out_pol[i, j, k, l, m] = best_a[m]
-                            else:
-                                out_v[i, j, k, l, m] = cur_q[m]
-                                out_pol[i, j, k, l, m] = pol[m]
+                    for m in range(NI):
+                        if best[m] < cur_q[m] - tie_tol * (abs(cur_q[m]) + 1.0):
+                            out_v[i, j, k, l, m] = best[m]
+                            out_pol[i, j, k, l, m] = best_a[m]
+                        else:
+                            out_v[i, j, k, l, m] = cur_q[m]
+                            out_pol[i, j, k, l, m] = pol[m]
 
 
 @nb.njit(parallel=True, cache=True, fastmath=True)
@@ -282,19 +244,7 @@ def _expect(VI, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, 
             for k in range(NV):
                 ns = sup_n[i, j, k]
                 for l in range(NVY):
-                    nc = 0
-                    for ci in range(2):
-                        wi = T_wx1[i, k] if ci else 1.0 - T_wx1[i, k]
-                        if wi == 0.0:
-                            continue
-                        for cj in range(2):
-                            wj = T_wy1[j, l] if cj else 1.0 - T_wy1[j, l]
-                            if wj == 0.0:
-                                continue
-                            xi[nc] = T_ix0[i, k] + ci
-                            yj[nc] = T_iy0[j, l] + cj
-                            wc[nc] = wi * wj
-                            nc += 1
+                    nc = _xy_corners(T_ix0, T_wx1, T_iy0, T_wy1, i, j, k, l, xi, yj, wc)
                     uniform_ay = True
                     for m in range(NI):
                         a = policy[i, j, k, l, m]
@@ -381,8 +331,8 @@ class Operator:
         _interp_vint(J, self.T.im0, self.T.wi1, self._VI)
         q = np.empty(self.shape)
         pol = np.empty(self.shape, np.int32)
-        _backup(self._VI, *self._tables(), self.T.g_state, self.T.g_act, self.cfg.gamma, policy, True,
-                float(self.cfg.solver.get("tie_tol", 1e-9)), q, pol)
+        _improve(self._VI, *self._tables(), self.T.g_state, self.T.g_act, self.cfg.gamma, policy,
+                 float(self.cfg.solver.get("tie_tol", 1e-9)), q, pol)
         return pol, q
 
     def evaluate(self, policy: np.ndarray, J0: np.ndarray | None, rtol: float, maxiter: int) -> tuple[np.ndarray, int, float]:

@@ -6,7 +6,7 @@ import pytest
 
 from policy_tools.data.commonroad import read_commonroad
 from policy_tools.data.interactions import extract_interactions, lane_changes, tpm_samples
-from policy_tools.data.ngsim import FT, RAW_COLUMNS, read_ngsim
+from policy_tools.data.ngsim import FT, read_ngsim
 from policy_tools.data.tracks import DataError
 
 EXPORT_HEADER = ("Vehicle_ID,Frame_ID,Total_Frames,Global_Time,Local_X,Local_Y,Global_X,Global_Y,v_length,v_Width,"
