@@ -1,0 +1,150 @@
+#!/usr/bin/env bash
+# Start one lane-change scenario of the networked simulator, every node its own process, wait for the
+# run to end, stop every process started here, and exit with the run's status:
+#   0 lane change completed, 10 collision, 11 time limit, 20 a participant stopped answering,
+#   2 a node could not start (bad parameter, missing or mismatched policy file), 64 bad usage.
+#
+#   ros2_ws/launch/run_scenario.sh --lkv sdp|idm --lcv sdp|gt --seed 7 --out bags/run7
+#
+# Nodes run as `ros2 run lane_change_sim <exe>` on a full ROS 2 install (after colcon build and
+# sourcing), else as the same executables from the project's pip install (PATH or ./.venv/bin).
+# Discovery stays on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) unless --network is given;
+# ROS_DOMAIN_ID is taken from the environment.
+set -u
+
+usage() {
+  sed -n '2,12p' "$0" | sed 's/^# \{0,1\}//'
+  cat <<'EOF'
+options:
+  --lkv sdp|idm            the LKV's decision-maker (default sdp; human drivers arrive with the teleop nodes)
+  --lcv sdp|gt             the LCV's decision-maker (default sdp)
+  --lkv-policy P           SDP policy for the LKV: a .npz file or a character (aggressive, conservative)
+  --lcv-policy P           SDP policy for the LCV
+  --seed N                 initial conditions and sensing noise (default 0)
+  --condition C            nominal (default) or harsh
+  --out DIR                run folder: summary.json and logs/ (default bags/run-SEED)
+  --duration S             time limit, s (default 20)
+  --dt S                   simulation step, s (default 0.05)
+  --decision-dt S          decision period, s (default 0.1)
+  --vehicle-model M        point_mass (default), ks or st
+  --realtime [SPEED]       pace the clock to the wall clock (default lockstep)
+  --network                discover peers on the network (sets ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET)
+  --only GROUP             start only: lkv (its dynamics and driver), lcv, or core (clock and supervisor)
+EOF
+}
+
+LKV=sdp; LCV=sdp; LKV_POLICY=""; LCV_POLICY=""; SEED=0; CONDITION=nominal; OUT=""; DURATION=20.0
+DT=0.05; DECISION_DT=0.1; MODEL=point_mass; MODE=lockstep; SPEED=1.0; ONLY=all
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --lkv) LKV="$2"; shift 2 ;;
+    --lcv) LCV="$2"; shift 2 ;;
+    --lkv-policy) LKV_POLICY="$2"; shift 2 ;;
+    --lcv-policy) LCV_POLICY="$2"; shift 2 ;;
+    --seed) SEED="$2"; shift 2 ;;
+    --condition) CONDITION="$2"; shift 2 ;;
+    --out) OUT="$2"; shift 2 ;;
+    --duration) DURATION="$2"; shift 2 ;;
+    --dt) DT="$2"; shift 2 ;;
+    --decision-dt) DECISION_DT="$2"; shift 2 ;;
+    --vehicle-model) MODEL="$2"; shift 2 ;;
+    --realtime) MODE=realtime; if [[ "${2:-}" =~ ^[0-9.]+$ ]]; then SPEED="$2"; shift; fi; shift ;;
+    --network) export ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET; shift ;;
+    --only) ONLY="$2"; shift 2 ;;
+    -h|--help) usage; exit 0 ;;
+    *) echo "run_scenario.sh: unknown option $1 (see --help)" >&2; exit 64 ;;
+  esac
+done
+case "$LKV" in sdp|idm) ;; human) echo "run_scenario.sh: --lkv human needs the teleop nodes (not built yet)" >&2; exit 64 ;;
+  *) echo "run_scenario.sh: --lkv must be sdp or idm, got '$LKV'" >&2; exit 64 ;; esac
+case "$LCV" in sdp|gt) ;; human) echo "run_scenario.sh: --lcv human needs the teleop nodes (not built yet)" >&2; exit 64 ;;
+  *) echo "run_scenario.sh: --lcv must be sdp or gt, got '$LCV'" >&2; exit 64 ;; esac
+[ -n "$OUT" ] || OUT="bags/run-$SEED"
+mkdir -p "$OUT/logs"
+export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
+export ROS_LOG_DIR="${ROS_LOG_DIR:-$OUT/logs/ros}"
+export RCUTILS_COLORIZED_OUTPUT=0
+
+HERE="$(cd "$(dirname "$0")" && pwd)"
+REPO="$(cd "$HERE/../.." && pwd)"
+exe() {  # the command that runs executable $1
+  if command -v ros2 >/dev/null 2>&1 && ros2 pkg prefix lane_change_sim >/dev/null 2>&1; then
+    echo "ros2 run lane_change_sim $1"
+  elif command -v "$1" >/dev/null 2>&1; then
+    command -v "$1"
+  elif [ -x "$REPO/.venv/bin/$1" ]; then
+    echo "$REPO/.venv/bin/$1"
+  else
+    echo "run_scenario.sh: executable $1 not found (pip install the project, or colcon build and source ros2_ws)" >&2
+    exit 2
+  fi
+}
+
+NAMES=(); PIDS=()
+start() {  # start NAME EXE ARGS...
+  local name="$1" cmd
+  cmd="$(exe "$2")" || exit 2
+  shift 2
+  # shellcheck disable=SC2086
+  $cmd --ros-args --log-level "${LOG_LEVEL:-warn}" -p use_sim_time:=true "$@" >"$OUT/logs/$name.log" 2>&1 &
+  NAMES+=("$name"); PIDS+=("$!")
+}
+stop_all() {
+  for pid in "${PIDS[@]}"; do kill -TERM "$pid" 2>/dev/null; done
+  for _ in $(seq 1 30); do
+    alive=0; for pid in "${PIDS[@]}"; do kill -0 "$pid" 2>/dev/null && alive=1; done
+    [ $alive = 0 ] && break; sleep 0.1
+  done
+  for pid in "${PIDS[@]}"; do kill -KILL "$pid" 2>/dev/null; done
+  wait 2>/dev/null
+}
+trap 'stop_all; exit 130' INT TERM
+
+COMMON=(-p "dt:=$DT")
+driver_args() {  # role kind policy
+  local a=(-r "__ns:=/$1" "${COMMON[@]}" -p "decision_dt:=$DECISION_DT")
+  [ "$2" = sdp ] && [ -n "$3" ] && a+=(-p "policy:=$3")
+  printf '%s\n' "${a[@]}"
+}
+if [ "$ONLY" = all ] || [ "$ONLY" = core ]; then
+  start scenario_supervisor scenario_supervisor "${COMMON[@]}" -p "seed:=$SEED" -p "condition:=$CONDITION" \
+    -p "t_max:=$DURATION" -p "decision_dt:=$DECISION_DT" -p "vehicle_model:=$MODEL" -p "out:=$OUT" \
+    -p "lkv_model:=$LKV${LKV_POLICY:+:$LKV_POLICY}" -p "lcv_model:=$LCV${LCV_POLICY:+:$LCV_POLICY}"
+  start sim_clock sim_clock "${COMMON[@]}" -p "mode:=$MODE" -p "speed:=$SPEED" -p "t_max:=$DURATION"
+fi
+for role in lkv lcv; do
+  [ "$ONLY" = all ] || [ "$ONLY" = "$role" ] || continue
+  kind=$LKV; policy=$LKV_POLICY
+  [ $role = lcv ] && { kind=$LCV; policy=$LCV_POLICY; }
+  start "$role-vehicle_dynamics" vehicle_dynamics -r "__ns:=/$role" "${COMMON[@]}" -p "vehicle_model:=$MODEL"
+  mapfile -t dargs < <(driver_args "$role" "$kind" "$policy")
+  start "$role-${kind}_driver" "${kind}_driver" "${dargs[@]}"
+done
+
+# wait for the run to end: the supervisor (or, with --only, every node started here) exits
+status=""
+while [ -z "$status" ]; do
+  sleep 0.2
+  for i in "${!PIDS[@]}"; do
+    pid=${PIDS[$i]}; name=${NAMES[$i]}
+    kill -0 "$pid" 2>/dev/null && continue
+    wait "$pid"; rc=$?
+    PIDS[$i]=0
+    if [ $rc = 1 ] || [ $rc = 2 ]; then  # a start-up error (2) or a crash (1): report it and stop the others
+      echo "run_scenario.sh: $name $([ $rc = 2 ] && echo "could not start" || echo "crashed"):" >&2
+      grep -hiE "error|exception" "$OUT/logs/$name.log" | tail -n 3 >&2
+      status=2; break
+    fi
+    if [ "$name" = scenario_supervisor ]; then status=$rc; break; fi
+  done
+  if [ "$ONLY" != all ] && [ "$ONLY" != core ] && [ -z "$status" ]; then
+    running=0; for pid in "${PIDS[@]}"; do [ "$pid" != 0 ] && kill -0 "$pid" 2>/dev/null && running=1; done
+    [ $running = 0 ] && status=0
+  fi
+done
+PIDS=($(for p in "${PIDS[@]}"; do [ "$p" != 0 ] && echo "$p"; done))
+stop_all
+if [ -f "$OUT/summary.json" ]; then
+  echo "run_scenario.sh: $(python3 -c "import json,sys; s=json.load(open(sys.argv[1])); print(f\"{s['end_reason']} after {s.get('duration', 0):.2f} s (seed {s['seed']})\")" "$OUT/summary.json"); wrote $OUT/summary.json"
+fi
+exit "$status"

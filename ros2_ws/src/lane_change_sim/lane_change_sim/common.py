@@ -1,0 +1,169 @@
+"""Shared pieces of the nodes: message conversions, QoS, parameters with ranges, a clean main().
+
+Time: step k of a run is at t_k = k * dt; stamps carry it in integer nanoseconds, so a stamp maps back
+to its step exactly.  Odometry is in the road frame ``map`` (x along the road, y left): pose, and the
+twist in the vehicle frame ``<ns>/base_link`` as REP-105 asks.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from typing import Any, Callable
+
+import rclpy
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import AccelStamped
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
+
+from sim_bridge.core.vehicle import VehicleState
+
+#: reliable, keep-last 20: replies from several publishers on one topic must not overwrite each other
+RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20, reliability=ReliabilityPolicy.RELIABLE)
+#: the run's initial conditions, latched for late joiners
+LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+ROLES = ("lkv", "lcv")
+EXIT_CODES = {"completed": 0, "collision": 10, "timeout": 11, "fault": 20, "error": 2}
+
+
+def stamp(k: int, dt_ns: int) -> Time:
+    ns = k * dt_ns
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def step_of(t: Time, dt_ns: int) -> int:
+    return round((t.sec * 1_000_000_000 + t.nanosec) / dt_ns)
+
+
+def dt_to_ns(dt: float) -> int:
+    return round(dt * 1e9)
+
+
+def to_odometry(s: VehicleState, k: int, dt_ns: int, ns: str) -> Odometry:
+    m = Odometry()
+    m.header.stamp = stamp(k, dt_ns)
+    m.header.frame_id = "map"
+    m.child_frame_id = f"{ns}/base_link"
+    m.pose.pose.position.x, m.pose.pose.position.y = s.x, s.y
+    m.pose.pose.orientation.z, m.pose.pose.orientation.w = math.sin(s.yaw / 2), math.cos(s.yaw / 2)
+    c, sn = math.cos(s.yaw), math.sin(s.yaw)
+    m.twist.twist.linear.x = c * s.vx + sn * s.vy
+    m.twist.twist.linear.y = -sn * s.vx + c * s.vy
+    return m
+
+
+def from_odometry(m: Odometry, accel: tuple[float, float] = (0.0, 0.0)) -> VehicleState:
+    q = m.pose.pose.orientation
+    yaw = 2.0 * math.atan2(q.z, q.w)
+    c, sn = math.cos(yaw), math.sin(yaw)
+    u, v = m.twist.twist.linear.x, m.twist.twist.linear.y
+    return VehicleState(m.pose.pose.position.x, m.pose.pose.position.y, c * u - sn * v, sn * u + c * v,
+                        accel[0], accel[1], yaw)
+
+
+def accel_msg(ax: float, ay: float, k: int, dt_ns: int, frame: str = "map") -> AccelStamped:
+    m = AccelStamped()
+    m.header.stamp = stamp(k, dt_ns)
+    m.header.frame_id = frame
+    m.accel.linear.x, m.accel.linear.y = ax, ay
+    return m
+
+
+def status_msg(name: str, state: str, message: str, k: int, dt_ns: int, values: dict[str, Any] | None = None,
+               level: bytes | None = None) -> DiagnosticArray:
+    d = DiagnosticArray()
+    d.header.stamp = stamp(k, dt_ns)
+    st = DiagnosticStatus()
+    st.name, st.message, st.hardware_id = name, message, "lane_change_sim"
+    st.level = level if level is not None else (DiagnosticStatus.OK if state in ("running", "completed")
+                                                else DiagnosticStatus.ERROR)
+    st.values = [KeyValue(key="state", value=state)] + [KeyValue(key=str(a), value=str(b)) for a, b in (values or {}).items()]
+    d.status = [st]
+    return d
+
+
+def status_state(d: DiagnosticArray) -> str:
+    for kv in d.status[0].values if d.status else []:
+        if kv.key == "state":
+            return kv.value
+    return ""
+
+
+def json_msg(obj: Any) -> String:
+    return String(data=json.dumps(obj, sort_keys=True))
+
+
+def declare(node: Node, name: str, default: Any, description: str, lo: float | None = None, hi: float | None = None,
+            choices: tuple[str, ...] | None = None) -> Any:
+    """Declare a parameter with its description and range; out-of-range values stop the node with a
+    message naming the parameter."""
+    d = ParameterDescriptor(description=description)
+    if lo is not None and isinstance(default, float):
+        d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+    elif lo is not None and isinstance(default, int) and not isinstance(default, bool):
+        d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+    if choices:
+        d.additional_constraints = f"one of {', '.join(choices)}"
+    try:
+        value = node.declare_parameter(name, default, d).value
+    except Exception as exc:  # rclpy raises InvalidParameterValueException for out-of-range values
+        raise StartupError(f"{node.get_fully_qualified_name()}: parameter '{name}': {exc}") from None
+    if choices and value not in choices:
+        raise StartupError(f"{node.get_fully_qualified_name()}: parameter '{name}' is {value!r}, expected one of {choices}")
+    return value
+
+
+class StartupError(RuntimeError):
+    """A node cannot start: a parameter out of range, a missing or mismatched policy file."""
+
+
+def executor():
+    try:
+        from rclpy.experimental import EventsExecutor
+
+        return EventsExecutor()
+    except ImportError:  # older rclpy
+        from rclpy.executors import SingleThreadedExecutor
+
+        return SingleThreadedExecutor()
+
+
+def run(make: Callable[[], Node], argv: list[str] | None = None) -> int:
+    """rclpy main: spin until Ctrl-C, SIGTERM or the node asks to stop; returns the node's exit code."""
+    try:
+        rclpy.init(args=argv if argv is not None else sys.argv)
+    except Exception as exc:  # malformed --ros-args
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_CODES["error"]
+    code = 0
+    node = None
+    try:
+        node = make()
+        ex = executor()
+        ex.add_node(node)
+        while rclpy.ok() and getattr(node, "exit_code", None) is None:
+            ex.spin_once(timeout_sec=0.1)
+        code = getattr(node, "exit_code", None) or 0
+        linger = time.monotonic() + 0.3  # let the last messages (the final status) reach their readers
+        while rclpy.ok() and time.monotonic() < linger:
+            ex.spin_once(timeout_sec=0.05)
+    except StartupError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        code = EXIT_CODES["error"]
+    except (KeyboardInterrupt, ExternalShutdownException):
+        code = getattr(node, "exit_code", None) or 0
+    finally:
+        if node is not None:
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.try_shutdown()
+    return code

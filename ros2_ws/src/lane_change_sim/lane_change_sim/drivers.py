@@ -1,0 +1,149 @@
+"""sdp_driver, idm_driver, gt_driver: a decision-maker of the simulation core as a node.
+
+Each subscribes to both vehicles' odometry and, for every step k once both states at t_k are in,
+publishes ``cmd`` (geometry_msgs/AccelStamped, a_X and a_Y in the road frame) stamped t_k: a new
+decision every ``decision_dt``, the held command in between.  Harsh runs add the core's seeded sensing
+noise to the opponent's state, exactly as the in-process simulation does.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+from geometry_msgs.msg import AccelStamped
+from nav_msgs.msg import Odometry
+from rclpy.node import Node
+from std_msgs.msg import String
+
+from sim_bridge.core.drivers import Command, GtDriver, GtParams, IdmDriver, IdmParams, Observation, SdpDriver
+from sim_bridge.core.scenario import ScenarioConfig, Sensor
+
+from .common import LATCHED, RELIABLE, ROLES, StartupError, accel_msg, declare, dt_to_ns, from_odometry, run, step_of
+
+
+class DriverNode(Node):
+    kind = ""
+
+    def __init__(self) -> None:
+        super().__init__(f"{self.kind}_driver")
+        ns = self.get_namespace().strip("/")
+        self.role = declare(self, "role", ns if ns in ROLES else "lkv", "which vehicle this driver drives", choices=ROLES)
+        self.dt = declare(self, "dt", 0.05, "simulation step, s", 0.01, 0.05)
+        self.decision_dt = declare(self, "decision_dt", 0.1, "decision period, s (a multiple of dt)", 0.01, 1.0)
+        self.every = round(self.decision_dt / self.dt)
+        if abs(self.every * self.dt - self.decision_dt) > 1e-9 or self.every < 1:
+            raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'decision_dt' ({self.decision_dt}) "
+                               f"is not a multiple of 'dt' ({self.dt})")
+        self.dt_ns = dt_to_ns(self.dt)
+        self.driver = self.make_driver()
+        self.driver.reset()
+        self.other = "lcv" if self.role == "lkv" else "lkv"
+        self.initial = None
+        self.sensor = None
+        self.states: dict[str, dict[int, Odometry]] = {"lkv": {}, "lcv": {}}
+        self.sent: dict[int, Command] = {}
+        self.cmd = Command(0.0)
+        self.exit_code = None
+        self.pub = self.create_publisher(AccelStamped, "cmd", RELIABLE)
+        self.create_subscription(String, "/run/initial_conditions", self._on_initial, LATCHED)
+        for r in ROLES:
+            self.create_subscription(Odometry, f"/{r}/odom", lambda m, r=r: self._on_odom(r, m), RELIABLE)
+
+    def make_driver(self):
+        raise NotImplementedError
+
+    def _on_initial(self, msg: String) -> None:
+        if self.initial is None:
+            self.initial = json.loads(msg.data)
+            cfg = ScenarioConfig(dt=self.dt, decision_dt=self.decision_dt, condition=self.initial["condition"])
+            self.sensor = Sensor(int(self.initial["seed"]), self.role, cfg)
+            for k in sorted(set(self.states["lkv"]) & set(self.states["lcv"])):
+                self._step(k)
+
+    def _on_odom(self, role: str, msg: Odometry) -> None:
+        k = step_of(msg.header.stamp, self.dt_ns)
+        self.states[role][k] = msg
+        if k in self.states[self.other if role == self.role else self.role]:
+            self._step(k)
+
+    def _step(self, k: int) -> None:
+        if self.initial is None:
+            return
+        if k in self.sent:  # a repeated state: repeat the answer
+            self.pub.publish(accel_msg(self.sent[k].ax, self.sent[k].ay, k, self.dt_ns))
+            return
+        if self.sent and k != max(self.sent) + 1:
+            return
+        if k % self.every == 0:
+            ego = from_odometry(self.states[self.role][k])
+            other = self.sensor.observe(from_odometry(self.states[self.other][k]))
+            v0 = self.initial["initial"][f"v_{self.role}"]
+            obs = Observation(k * self.dt, ego, other, v0, self.initial["lane_width"], 0.0)
+            self.cmd = self.driver.decide(obs)
+        self.sent[k] = self.cmd
+        self.pub.publish(accel_msg(self.cmd.ax, self.cmd.ay, k, self.dt_ns))
+        for r in ROLES:  # keep memory flat over long runs
+            self.states[r].pop(k - 2, None)
+        self.sent.pop(k - 5, None)
+
+
+class SdpDriverNode(DriverNode):
+    kind = "sdp"
+
+    def make_driver(self):
+        from policy_tools import load_policy
+        from policy_tools.defaults import default_policy
+        from policy_tools.npzfile import ModelFileError
+
+        spec = declare(self, "policy", "", "policy file (.npz), or a default character: '' (neutral), "
+                                           "'aggressive', 'conservative'")
+        lookup = declare(self, "lookup", "linear", "policy look-up", choices=("nearest", "linear"))
+        try:
+            path = spec if spec.endswith(".npz") else default_policy(self.role, spec, progress=False)
+            policy = load_policy(path, lookup)
+        except (ModelFileError, FileNotFoundError) as exc:
+            raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'policy': {exc}") from None
+        if policy.role != self.role:
+            raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'policy': {path} is an "
+                               f"{policy.role.upper()} policy, but this driver drives the {self.role.upper()}")
+        return SdpDriver(policy, self.role)
+
+
+class IdmDriverNode(DriverNode):
+    kind = "idm"
+
+    def make_driver(self):
+        if self.role != "lkv":
+            raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'role': the IDM drives the LKV")
+        p = IdmParams()
+        vals = {f: declare(self, f, float(getattr(p, f)), f"IDM {f} (Treiber et al. 2000 unless set)", lo, hi)
+                for f, lo, hi in (("a_max", 0.1, 10.0), ("b", 0.1, 10.0), ("T", 0.1, 5.0), ("s0", 0.0, 20.0),
+                                  ("delta", 1.0, 10.0), ("a_min", -10.0, 0.0))}
+        return IdmDriver(replace(p, **vals))
+
+
+class GtDriverNode(DriverNode):
+    kind = "gt"
+
+    def make_driver(self):
+        if self.role != "lcv":
+            raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'role': the GT controller drives the LCV")
+        p = GtParams()
+        vals = {f: declare(self, f, float(getattr(p, f)), f"GT {f} (see sim_bridge.core.drivers.GtParams)", lo, hi)
+                for f, lo, hi in (("q", 0.0, 1.0), ("t_c", 0.5, 10.0), ("sigma_h", 0.1, 5.0), ("sigma_space", 0.1, 5.0),
+                                  ("w", 0.0, 10.0), ("h_go", 0.0, 5.0), ("k_yaw", 0.0, 10.0), ("kp", 0.0, 10.0),
+                                  ("ki", 0.0, 10.0))}
+        return GtDriver(replace(p, **vals))
+
+
+def sdp_main(argv: list[str] | None = None) -> int:
+    return run(SdpDriverNode, argv)
+
+
+def idm_main(argv: list[str] | None = None) -> int:
+    return run(IdmDriverNode, argv)
+
+
+def gt_main(argv: list[str] | None = None) -> int:
+    return run(GtDriverNode, argv)
+

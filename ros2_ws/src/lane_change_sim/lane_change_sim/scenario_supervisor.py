@@ -1,0 +1,149 @@
+"""scenario_supervisor: sets the run's initial conditions, judges it with the core's metrics, ends it.
+
+It publishes the initial conditions (``/run/initial_conditions``, latched JSON: seeded Table I or harsh
+starts, or explicit values), a status per step (``/run/status``, diagnostic_msgs/DiagnosticArray: state
+running / collision / completed / timeout / fault), road and vehicle markers (``/run/markers``,
+visualization_msgs/MarkerArray), and at the end ``summary.json`` in ``out`` with the same fields as the
+batch evaluation's per-run summary.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import AccelStamped, Point
+from nav_msgs.msg import Odometry
+from rclpy.node import Node
+from std_msgs.msg import String
+from visualization_msgs.msg import Marker, MarkerArray
+
+from sim_bridge.core.drivers import Command
+from sim_bridge.core.scenario import CONDITIONS, InitialConditions, ScenarioConfig, Trace, initial_conditions, summarize
+from sim_bridge.core.vehicle import LENGTH, WIDTH
+
+from .common import (EXIT_CODES, LATCHED, RELIABLE, ROLES, declare, dt_to_ns, from_odometry, json_msg, run,
+                     status_msg, status_state, step_of, stamp)
+
+
+class ScenarioSupervisor(Node):
+    def __init__(self) -> None:
+        super().__init__("scenario_supervisor")
+        self.seed = declare(self, "seed", 0, "seed of the initial conditions and the sensing noise", 0, 2**31 - 1)
+        condition = declare(self, "condition", "nominal", "nominal or harsh (near-collision start, noisy sensing)",
+                            choices=CONDITIONS)
+        dt = declare(self, "dt", 0.05, "simulation step, s", 0.01, 0.05)
+        self.cfg = ScenarioConfig(dt=dt, decision_dt=declare(self, "decision_dt", 0.1, "decision period, s", 0.01, 1.0),
+                                  t_max=declare(self, "t_max", 20.0, "time limit, s", 0.1, 3600.0),
+                                  lane_width=declare(self, "lane_width", 3.5, "lane width, m", 2.5, 5.0),
+                                  vehicle_model=declare(self, "vehicle_model", "point_mass", "vehicle model",
+                                                        choices=("point_mass", "ks", "st")),
+                                  condition=condition)
+        explicit = {f: declare(self, f, math.nan, f"explicit initial {f} in m or m/s (NaN: from the seed)")
+                    for f in ("x_lkv", "v_lkv", "x_lcv", "v_lcv")}
+        ic = initial_conditions(self.seed, condition)
+        self.ic = InitialConditions(**{f: (v if math.isfinite(explicit[f]) else getattr(ic, f)) for f, v in vars(ic).items()})
+        self.models = {r: declare(self, f"{r}_model", "", f"name of the {r.upper()}'s decision-maker (for the summary)")
+                       for r in ROLES}
+        self.out = declare(self, "out", "", "folder for summary.json ('' = do not write)")
+        self.dt_ns = dt_to_ns(dt)
+        self.trace = Trace(self.cfg)
+        self.states: dict[str, dict[int, Odometry]] = {r: {} for r in ROLES}
+        self.accels: dict[str, dict[int, tuple[float, float]]] = {r: {} for r in ROLES}
+        self.cmds: dict[str, Command] = {r: Command(0.0) for r in ROLES}
+        self.k = 0
+        self.exit_code = None
+        self.status_pub = self.create_publisher(DiagnosticArray, "/run/status", RELIABLE)
+        self.marker_pub = self.create_publisher(MarkerArray, "/run/markers", RELIABLE)
+        init_pub = self.create_publisher(String, "/run/initial_conditions", LATCHED)
+        init_pub.publish(json_msg({"seed": self.seed, "condition": condition, "lane_width": self.cfg.lane_width,
+                                   "initial": vars(self.ic), "dt": dt}))
+        for r in ROLES:
+            self.create_subscription(Odometry, f"/{r}/odom", lambda m, r=r: self._on_odom(r, m), RELIABLE)
+            self.create_subscription(AccelStamped, f"/{r}/accel", lambda m, r=r: self._on_accel(r, m), RELIABLE)
+            self.create_subscription(AccelStamped, f"/{r}/cmd", lambda m, r=r: self._on_cmd(r, m), RELIABLE)
+        self.create_subscription(DiagnosticArray, "/sim_clock/status", self._on_clock_status, RELIABLE)
+
+    def _on_cmd(self, role: str, m: AccelStamped) -> None:
+        self.cmds[role] = Command(m.accel.linear.x, m.accel.linear.y)
+
+    def _on_accel(self, role: str, m: AccelStamped) -> None:
+        self.accels[role][step_of(m.header.stamp, self.dt_ns)] = (m.accel.linear.x, m.accel.linear.y)
+        self._advance()
+
+    def _on_odom(self, role: str, m: Odometry) -> None:
+        k = step_of(m.header.stamp, self.dt_ns)
+        if k < self.k and self.trace.t:
+            self._status(k)  # a repeated step: repeat the answer
+            return
+        self.states[role][k] = m
+        self._advance()
+
+    def _advance(self) -> None:
+        while self.exit_code is None and all(self.k in self.states[r] and self.k in self.accels[r] for r in ROLES):
+            k = self.k
+            s = {r: from_odometry(self.states[r].pop(k), self.accels[r].pop(k)) for r in ROLES}
+            reason = self.trace.add(k * self.cfg.dt, s["lkv"], s["lcv"], self.cmds["lkv"], self.cmds["lcv"])
+            if k % 5 == 0 or reason:
+                self.marker_pub.publish(self._markers(s, k))
+            if reason:
+                self._finish(reason, k)
+            else:
+                self._status(k)
+            self.k += 1
+
+    def _status(self, k: int, state: str = "running", message: str = "running") -> None:
+        self.status_pub.publish(status_msg("scenario_supervisor", state, message, k, self.dt_ns,
+                                           {"seed": self.seed, "t": k * self.cfg.dt}))
+
+    def _on_clock_status(self, d: DiagnosticArray) -> None:
+        if status_state(d) == "fault" and self.exit_code is None:
+            self._finish("fault", self.k, d.status[0].message)
+
+    def _finish(self, reason: str, k: int, message: str = "") -> None:
+        self.trace.end_reason = self.trace.end_reason or reason
+        meta = {"seed": self.seed, "models": self.models, "initial": vars(self.ic), "source": "ros2"}
+        if self.trace.t:
+            summary = summarize(self.trace, meta)
+        else:
+            summary = {**meta, "end_reason": reason}
+        if reason == "fault":
+            summary["end_reason"], summary["fault"] = "fault", message
+        if self.out:
+            Path(self.out).mkdir(parents=True, exist_ok=True)
+            (Path(self.out) / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True))
+        msg = message or f"run ended: {reason} at t = {k * self.cfg.dt:.2f} s"
+        self._status(k, reason, msg)
+        self.get_logger().info(msg)
+        self.exit_code = EXIT_CODES[reason]
+
+    def _markers(self, s, k: int) -> MarkerArray:
+        arr = MarkerArray()
+        for i, (r, color) in enumerate((("lkv", (0.2, 0.4, 1.0)), ("lcv", (1.0, 0.3, 0.2)))):
+            m = Marker()
+            m.header.frame_id, m.header.stamp = "map", stamp(k, self.dt_ns)
+            m.ns, m.id, m.type, m.action = "vehicles", i, Marker.CUBE, Marker.ADD
+            m.pose.position.x, m.pose.position.y, m.pose.position.z = s[r].x, s[r].y, 0.75
+            m.pose.orientation.z, m.pose.orientation.w = math.sin(s[r].yaw / 2), math.cos(s[r].yaw / 2)
+            m.scale.x, m.scale.y, m.scale.z = LENGTH, WIDTH, 1.5
+            m.color.r, m.color.g, m.color.b, m.color.a = (*color, 1.0)
+            arr.markers.append(m)
+        for j, y in enumerate((-self.cfg.lane_width / 2, self.cfg.lane_width / 2, 1.5 * self.cfg.lane_width)):
+            m = Marker()
+            m.header.frame_id, m.header.stamp = "map", stamp(k, self.dt_ns)
+            m.ns, m.id, m.type, m.action = "road", j, Marker.LINE_STRIP, Marker.ADD
+            x0 = min(s["lkv"].x, s["lcv"].x) - 50
+            m.points = [Point(x=x0, y=y), Point(x=x0 + 150, y=y)]
+            m.scale.x = 0.15
+            m.color.r = m.color.g = m.color.b = m.color.a = 1.0
+            arr.markers.append(m)
+        return arr
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run(ScenarioSupervisor, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,109 @@
+"""sim_clock: owns simulation time and publishes /clock (rosgraph_msgs/Clock).
+
+Lockstep (default): /clock moves from t_k to t_{k+1} only after every participant has answered step
+k: each vehicle's state (``/<v>/odom``), each driver's command (``/<v>/cmd``) and the supervisor's
+status (``/run/status``); results then do not depend on CPU speed or network delay.  Real-time mode
+paces the same protocol to the wall clock (``speed`` x real time) for human drivers, and does not wait
+for the drivers of vehicles listed in ``human``.
+
+A participant that does not answer within ``answer_timeout_s`` (``startup_timeout_s`` for the first
+step) ends the run: the clock publishes a ``fault`` status naming it on ``/sim_clock/status`` and exits
+with code 20.  When the supervisor reports the end of the run, the clock exits with its code.
+"""
+from __future__ import annotations
+
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import AccelStamped
+from nav_msgs.msg import Odometry
+from rclpy.clock import Clock as RclClock, ClockType
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+
+from .common import EXIT_CODES, RELIABLE, ROLES, declare, dt_to_ns, run, stamp, status_msg, status_state, step_of
+
+OWNERS = {"lkv/odom": "/lkv/vehicle_dynamics", "lcv/odom": "/lcv/vehicle_dynamics", "lkv/cmd": "the LKV's driver",
+          "lcv/cmd": "the LCV's driver", "run/status": "/scenario_supervisor"}
+
+
+class SimClock(Node):
+    def __init__(self) -> None:
+        super().__init__("sim_clock")
+        self.dt = declare(self, "dt", 0.05, "simulation step, s", 0.01, 0.05)
+        self.mode = declare(self, "mode", "lockstep", "lockstep or realtime", choices=("lockstep", "realtime"))
+        self.speed = declare(self, "speed", 1.0, "real-time mode: simulated seconds per wall second", 0.05, 20.0)
+        human = declare(self, "human", "", "comma-separated vehicles driven by a person (realtime: not awaited)")
+        self.answer_timeout = declare(self, "answer_timeout_s", 3.0, "wall time a participant may take per step", 0.1, 600.0)
+        self.startup_timeout = declare(self, "startup_timeout_s", 60.0, "wall time to wait for the first step", 1.0, 3600.0)
+        self.t_max = declare(self, "t_max", 20.0, "simulated time limit, s (a safety net: the supervisor ends runs)", 0.1, 3600.0)
+        self.dt_ns = dt_to_ns(self.dt)
+        humans = {h.strip() for h in human.split(",") if h.strip()}
+        self.topics = [f"{r}/odom" for r in ROLES] + [f"{r}/cmd" for r in ROLES if r not in humans] + ["run/status"]
+        self.seen = {t: -1 for t in self.topics}
+        self.k = 0
+        self.exit_code = None
+        self.waiting_since = time.monotonic()
+        self.last_tick = time.monotonic()
+        self.pub = self.create_publisher(Clock, "/clock", RELIABLE)
+        self.status_pub = self.create_publisher(DiagnosticArray, "/sim_clock/status", RELIABLE)
+        for r in ROLES:
+            self.create_subscription(Odometry, f"/{r}/odom", lambda m, t=f"{r}/odom": self._answer(t, m.header.stamp), RELIABLE)
+            self.create_subscription(AccelStamped, f"/{r}/cmd", lambda m, t=f"{r}/cmd": self._answer(t, m.header.stamp), RELIABLE)
+        self.create_subscription(DiagnosticArray, "/run/status", self._on_status, RELIABLE)
+        # a wall-clock timer: this node owns simulation time, so it must not wait on it
+        self.create_timer(0.05, self._watchdog, clock=RclClock(clock_type=ClockType.STEADY_TIME))
+        self._publish()
+
+    def _publish(self) -> None:
+        self.pub.publish(Clock(clock=stamp(self.k, self.dt_ns)))
+
+    def _answer(self, topic: str, t) -> None:
+        if topic in self.seen:
+            self.seen[topic] = max(self.seen[topic], step_of(t, self.dt_ns))
+        self._try_advance()
+
+    def _on_status(self, d: DiagnosticArray) -> None:
+        state = status_state(d)
+        if state in ("collision", "completed", "timeout", "fault") and self.exit_code is None:
+            self.get_logger().info(f"run ended by the supervisor: {d.status[0].message}")
+            self.exit_code = EXIT_CODES[state]
+            return
+        self._answer("run/status", d.header.stamp)
+
+    def _try_advance(self) -> None:
+        if self.exit_code is not None or min(self.seen.values()) < self.k:
+            return
+        if self.mode == "realtime" and time.monotonic() - self.last_tick < self.dt / self.speed:
+            return
+        if (self.k + 1) * self.dt > self.t_max + 1e-9:
+            return
+        self.k += 1
+        self.last_tick = time.monotonic()
+        self.waiting_since = self.last_tick
+        self._publish()
+
+    def _watchdog(self) -> None:
+        if self.exit_code is not None:
+            return
+        self._try_advance()
+        waited = time.monotonic() - self.waiting_since
+        limit = self.startup_timeout if self.k == 0 else self.answer_timeout
+        if waited > limit:
+            missing = [t for t, s in self.seen.items() if s < self.k]
+            names = ", ".join(f"{OWNERS[t]} ({'/' + t})" for t in missing)
+            msg = f"{names} stopped answering at t = {self.k * self.dt:.2f} s (no reply for {waited:.1f} s)"
+            self.get_logger().error(msg)
+            self.status_pub.publish(status_msg("sim_clock", "fault", msg, self.k, self.dt_ns,
+                                               {"missing": ",".join(missing)}))
+            self.exit_code = EXIT_CODES["fault"]
+        elif waited > 0.5 and int(waited / 0.5) != int((waited - 0.05) / 0.5):
+            self._publish()  # repeat the step while waiting (late joiners, lost best-effort subscribers)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run(SimClock, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

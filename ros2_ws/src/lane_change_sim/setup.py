@@ -1,0 +1,38 @@
+"""ament_python package: `colcon build` then `ros2 run lane_change_sim <executable>`.
+
+The simulation core (policy_tools, sim_bridge) is the root project's Python package; install it
+(`pip install -e .` at the repository root) in the environment the nodes run in.
+"""
+from glob import glob
+
+from setuptools import setup
+
+PACKAGE = "lane_change_sim"
+EXECUTABLES = {
+    "sim_clock": "sim_clock",
+    "vehicle_dynamics": "vehicle_dynamics",
+    "sdp_driver": "drivers:sdp_main",
+    "idm_driver": "drivers:idm_main",
+    "gt_driver": "drivers:gt_main",
+    "scenario_supervisor": "scenario_supervisor",
+}
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=[PACKAGE],
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="lane-change-sim maintainers",
+    maintainer_email="maintainers@lane-change-sim.invalid",
+    description="Networked two-vehicle lane-change simulator over DDS",
+    license="BSD-3-Clause",
+    entry_points={"console_scripts": [
+        f"{name} = {PACKAGE}.{target if ':' in target else target + ':main'}" for name, target in EXECUTABLES.items()
+    ]},
+)
