@@ -29,12 +29,13 @@ options:
   --vehicle-model M        point_mass (default), ks or st
   --realtime [SPEED]       pace the clock to the wall clock (default lockstep)
   --network                discover peers on the network (sets ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET)
+  --start-delay S          hold step 0 for S wall seconds so observers are discovered (default 2)
   --only GROUP             start only: lkv (its dynamics and driver), lcv, or core (clock and supervisor)
 EOF
 }
 
 LKV=sdp; LCV=sdp; LKV_POLICY=""; LCV_POLICY=""; SEED=0; CONDITION=nominal; OUT=""; DURATION=20.0
-DT=0.05; DECISION_DT=0.1; MODEL=point_mass; MODE=lockstep; SPEED=1.0; ONLY=all
+DT=0.05; DECISION_DT=0.1; MODEL=point_mass; MODE=lockstep; SPEED=1.0; ONLY=all; START_DELAY=2.0
 while [ $# -gt 0 ]; do
   case "$1" in
     --lkv) LKV="$2"; shift 2 ;;
@@ -51,6 +52,7 @@ while [ $# -gt 0 ]; do
     --realtime) MODE=realtime; if [[ "${2:-}" =~ ^[0-9.]+$ ]]; then SPEED="$2"; shift; fi; shift ;;
     --network) export ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET; shift ;;
     --only) ONLY="$2"; shift 2 ;;
+    --start-delay) START_DELAY="$2"; shift 2 ;;
     -h|--help) usage; exit 0 ;;
     *) echo "run_scenario.sh: unknown option $1 (see --help)" >&2; exit 64 ;;
   esac
@@ -110,7 +112,8 @@ if [ "$ONLY" = all ] || [ "$ONLY" = core ]; then
   start scenario_supervisor scenario_supervisor "${COMMON[@]}" -p "seed:=$SEED" -p "condition:=$CONDITION" \
     -p "t_max:=$DURATION" -p "decision_dt:=$DECISION_DT" -p "vehicle_model:=$MODEL" -p "out:=$OUT" \
     -p "lkv_model:=$LKV${LKV_POLICY:+:$LKV_POLICY}" -p "lcv_model:=$LCV${LCV_POLICY:+:$LCV_POLICY}"
-  start sim_clock sim_clock "${COMMON[@]}" -p "mode:=$MODE" -p "speed:=$SPEED" -p "t_max:=$DURATION"
+  start sim_clock sim_clock "${COMMON[@]}" -p "mode:=$MODE" -p "speed:=$SPEED" -p "t_max:=$DURATION" \
+    -p "hold_start_s:=$START_DELAY"
 fi
 for role in lkv lcv; do
   [ "$ONLY" = all ] || [ "$ONLY" = "$role" ] || continue
@@ -136,6 +139,10 @@ while [ -z "$status" ]; do
       status=2; break
     fi
     if [ "$name" = scenario_supervisor ]; then status=$rc; break; fi
+    if [ "$name" = sim_clock ] && [ $rc = 20 ]; then  # a participant stopped answering
+      for _ in $(seq 1 30); do kill -0 "${PIDS[0]}" 2>/dev/null || break; sleep 0.1; done  # let the supervisor write
+      status=20; break
+    fi
   done
   if [ "$ONLY" != all ] && [ "$ONLY" != core ] && [ -z "$status" ]; then
     running=0; for pid in "${PIDS[@]}"; do [ "$pid" != 0 ] && kill -0 "$pid" 2>/dev/null && running=1; done

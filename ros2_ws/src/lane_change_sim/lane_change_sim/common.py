@@ -104,21 +104,32 @@ def json_msg(obj: Any) -> String:
 
 def declare(node: Node, name: str, default: Any, description: str, lo: float | None = None, hi: float | None = None,
             choices: tuple[str, ...] | None = None) -> Any:
-    """Declare a parameter with its description and range; out-of-range values stop the node with a
-    message naming the parameter."""
+    """Declare a parameter with its description and range; a value of the wrong type or out of range
+    stops the node with a message naming the parameter.  Float parameters also accept integers (6 = 6.0)."""
     d = ParameterDescriptor(description=description)
-    if lo is not None and isinstance(default, float):
+    is_float = isinstance(default, float)
+    if lo is not None and is_float:
         d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
     elif lo is not None and isinstance(default, int) and not isinstance(default, bool):
         d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
     if choices:
         d.additional_constraints = f"one of {', '.join(choices)}"
+    where = f"{node.get_fully_qualified_name()}: parameter '{name}'"
+    if is_float:
+        d.dynamic_typing = True  # accept an integer literal; the range is checked below
+        d.floating_point_range = []
     try:
         value = node.declare_parameter(name, default, d).value
     except Exception as exc:  # rclpy raises InvalidParameterValueException for out-of-range values
-        raise StartupError(f"{node.get_fully_qualified_name()}: parameter '{name}': {exc}") from None
+        raise StartupError(f"{where}: {exc}") from None
+    if is_float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise StartupError(f"{where} is {value!r}, expected a number")
+        value = float(value)
+        if lo is not None and not lo <= value <= hi:
+            raise StartupError(f"{where} is {value}, outside its range [{lo}, {hi}]")
     if choices and value not in choices:
-        raise StartupError(f"{node.get_fully_qualified_name()}: parameter '{name}' is {value!r}, expected one of {choices}")
+        raise StartupError(f"{where} is {value!r}, expected one of {choices}")
     return value
 
 

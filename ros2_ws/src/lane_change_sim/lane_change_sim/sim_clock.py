@@ -36,6 +36,8 @@ class SimClock(Node):
         human = declare(self, "human", "", "comma-separated vehicles driven by a person (realtime: not awaited)")
         self.answer_timeout = declare(self, "answer_timeout_s", 3.0, "wall time a participant may take per step", 0.1, 600.0)
         self.startup_timeout = declare(self, "startup_timeout_s", 60.0, "wall time to wait for the first step", 1.0, 3600.0)
+        self.hold_start = declare(self, "hold_start_s", 2.0, "wall time step 0 is held so that observers "
+                                  "(recorders, viewers, tests) are discovered before the run moves", 0.0, 60.0)
         self.t_max = declare(self, "t_max", 20.0, "simulated time limit, s (a safety net: the supervisor ends runs)", 0.1, 3600.0)
         self.dt_ns = dt_to_ns(self.dt)
         humans = {h.strip() for h in human.split(",") if h.strip()}
@@ -43,7 +45,7 @@ class SimClock(Node):
         self.seen = {t: -1 for t in self.topics}
         self.k = 0
         self.exit_code = None
-        self.waiting_since = time.monotonic()
+        self.started = self.waiting_since = self.last_repeat = time.monotonic()
         self.last_tick = time.monotonic()
         self.pub = self.create_publisher(Clock, "/clock", RELIABLE)
         self.status_pub = self.create_publisher(DiagnosticArray, "/sim_clock/status", RELIABLE)
@@ -76,6 +78,8 @@ class SimClock(Node):
             return
         if self.mode == "realtime" and time.monotonic() - self.last_tick < self.dt / self.speed:
             return
+        if self.k == 0 and time.monotonic() - self.started < self.hold_start:
+            return
         if (self.k + 1) * self.dt > self.t_max + 1e-9:
             return
         self.k += 1
@@ -97,7 +101,8 @@ class SimClock(Node):
             self.status_pub.publish(status_msg("sim_clock", "fault", msg, self.k, self.dt_ns,
                                                {"missing": ",".join(missing)}))
             self.exit_code = EXIT_CODES["fault"]
-        elif waited > 0.5 and int(waited / 0.5) != int((waited - 0.05) / 0.5):
+        elif waited > 0.5 and time.monotonic() - self.last_repeat > 0.5:
+            self.last_repeat = time.monotonic()
             self._publish()  # repeat the step while waiting (late joiners, lost best-effort subscribers)
 
 

@@ -34,6 +34,7 @@ class VehicleDynamics(Node):
         self.k = 0  # the step of the model's current state
         self.clock_k = -1
         self.published = -1
+        self.last = None
         self.exit_code = None
         self.odom_pub = self.create_publisher(Odometry, "odom", RELIABLE)
         self.accel_pub = self.create_publisher(AccelStamped, "accel", RELIABLE)
@@ -51,9 +52,11 @@ class VehicleDynamics(Node):
         self._maybe_publish()
 
     def _on_clock(self, msg: Clock) -> None:
-        self.clock_k = max(self.clock_k, step_of(msg.clock, self.dt_ns))
-        if self.clock_k >= 0 and self.published == self.clock_k and self.model is not None:
-            self._publish()  # the clock repeats a step while it waits: repeat the answer
+        k = step_of(msg.clock, self.dt_ns)
+        self.clock_k = max(self.clock_k, k)
+        if k == self.published and self.last is not None:
+            for pub, m in zip((self.odom_pub, self.accel_pub), self.last):
+                pub.publish(m)  # the clock repeats a step while it waits: repeat the answer
         self._maybe_publish()
 
     def _maybe_publish(self) -> None:
@@ -62,8 +65,10 @@ class VehicleDynamics(Node):
 
     def _publish(self) -> None:
         s = self.model.state
-        self.odom_pub.publish(to_odometry(s, self.k, self.dt_ns, self.get_namespace().strip("/")))
-        self.accel_pub.publish(accel_msg(s.ax, s.ay, self.k, self.dt_ns))
+        self.last = (to_odometry(s, self.k, self.dt_ns, self.get_namespace().strip("/")),
+                     accel_msg(s.ax, s.ay, self.k, self.dt_ns))
+        self.odom_pub.publish(self.last[0])
+        self.accel_pub.publish(self.last[1])
         self.published = self.k
 
     def _on_cmd(self, msg: AccelStamped) -> None:

@@ -1,0 +1,175 @@
+"""The ROS 2 node suite end to end: lockstep over DDS, determinism against the in-process core, faults,
+start-up errors, colcon.  Every test runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and its own
+ROS_DOMAIN_ID."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import REPO
+
+rclpy = pytest.importorskip("rclpy", reason="ROS 2 (rclpy) is not installed: pip install -e '.[ros]'")
+
+SCRIPT = REPO / "ros2_ws" / "launch" / "run_scenario.sh"
+_domain = [int(os.environ.get("ROS_DOMAIN_ID", "100")) % 50 + 120]
+
+
+def _env() -> dict[str, str]:
+    _domain[0] += 1
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(_domain[0]))
+    env["PATH"] = f"{Path(sys.executable).parent}:{env['PATH']}"
+    return env
+
+
+def _node_processes() -> list[str]:
+    out = subprocess.run(["ps", "-ww", "-eo", "pid,args"], capture_output=True, text=True).stdout
+    names = ("sim_clock", "vehicle_dynamics", "_driver", "scenario_supervisor")
+    return [ln for ln in out.splitlines() if any(n in ln for n in names) and "--ros-args" in ln]
+
+
+class Recorder:
+    """An independent rclpy subscriber: /clock and both vehicles' odometry."""
+
+    def __init__(self, domain: int) -> None:
+        from nav_msgs.msg import Odometry
+        from rosgraph_msgs.msg import Clock
+
+        os.environ["ROS_DOMAIN_ID"] = str(domain)
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+        self.ctx = rclpy.context.Context()
+        rclpy.init(context=self.ctx)
+        self.node = rclpy.create_node("test_recorder", context=self.ctx)
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+        qos = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE)
+        self.clock: list[int] = []
+        self.odom: dict[str, dict[int, tuple[float, float, float, float]]] = {"lkv": {}, "lcv": {}}
+        self.node.create_subscription(Clock, "/clock", lambda m: self.clock.append(m.clock.sec * 10**9 + m.clock.nanosec), qos)
+        for r in ("lkv", "lcv"):
+            self.node.create_subscription(Odometry, f"/{r}/odom", lambda m, r=r: self._odom(r, m), qos)
+        self.ex = rclpy.executors.SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+        self.stop = False
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _odom(self, role, m) -> None:
+        from lane_change_sim.common import from_odometry
+
+        k = round((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec) / 50_000_000)
+        s = from_odometry(m)
+        self.odom[role][k] = (s.x, s.y, s.vx, s.vy)
+
+    def _spin(self) -> None:
+        while not self.stop:
+            self.ex.spin_once(timeout_sec=0.05)
+
+    def close(self) -> None:
+        self.stop = True
+        self.thread.join()
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.ctx)
+
+
+def _run(args: list[str], env: dict[str, str], timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run(["bash", str(SCRIPT), *args], env=env, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.parametrize("lkv,lcv,seed", [("sdp", "sdp", 7), ("idm", "gt", 3)])
+def test_networked_run_matches_the_core_step_for_step(tmp_path, lkv, lcv, seed):
+    from sim_bridge.core.scenario import ScenarioConfig
+    from sim_bridge.evaluation.batch import run_one
+
+    env = _env()
+    rec = Recorder(int(env["ROS_DOMAIN_ID"]))
+    try:
+        time.sleep(1.0)  # let the recorder be discovered before the run starts
+        r = _run(["--lkv", lkv, "--lcv", lcv, "--seed", str(seed), "--out", str(tmp_path / "run"),
+                  "--start-delay", "6"], env)
+        time.sleep(0.5)
+    finally:
+        rec.close()
+    direct = run_one(lkv, lcv, seed, ScenarioConfig(), keep_trace=True)
+    expected = {"completed": 0, "collision": 10, "timeout": 11}[direct["end_reason"]]
+    assert r.returncode == expected, r.stderr
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["end_reason"] == direct["end_reason"] and summary["steps"] == direct["steps"]
+    for role in ("lkv", "lcv"):
+        for f in ("x", "y", "vx", "vy"):
+            assert summary["final"][role][f] == pytest.approx(direct["final"][role][f], abs=1e-9)
+    for key, v in direct["metrics"].items():
+        assert summary["metrics"][key] == pytest.approx(v, abs=1e-9), key
+    # the independent subscriber: /clock moves by exactly dt, and both vehicles' odometry every step
+    ticks = np.unique(rec.clock)
+    assert np.all(np.diff(ticks) == 50_000_000) and len(ticks) >= direct["steps"] - 1
+    tr = direct["trace"]
+    n = direct["steps"]
+    for role in ("lkv", "lcv"):
+        assert set(range(n)) <= set(rec.odom[role]), f"{role}: odometry missing for some steps"
+        got = np.array([rec.odom[role][k] for k in range(n)])
+        want = np.stack([tr[role][f] for f in ("x", "y", "vx", "vy")], axis=1)
+        assert np.max(np.abs(got - want)) < 1e-9
+    assert not _node_processes()
+
+
+def test_killed_vehicle_ends_the_run_naming_it(tmp_path):
+    env = _env()
+    out = tmp_path / "run"
+    p = subprocess.Popen(["bash", str(SCRIPT), "--seed", "1", "--duration", "600", "--realtime", "0.5", "--out", str(out)], env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    pid = None
+    deadline = time.monotonic() + 60
+    while pid is None and time.monotonic() < deadline:  # wait until the run is under way, then kill the LKV
+        time.sleep(0.5)
+        if (out / "logs" / "lkv-vehicle_dynamics.log").exists():
+            for line in _node_processes():
+                if "vehicle_dynamics" in line and "__ns:=/lkv" in line:
+                    pid = int(line.split()[0])
+    assert pid is not None
+    time.sleep(6.0)  # past the clock's start hold: the run is moving
+    killed_at = time.monotonic()
+    os.kill(pid, signal.SIGKILL)
+    rc = p.wait(timeout=60)
+    assert rc == 20, p.stderr.read()
+    assert time.monotonic() - killed_at < 15  # the clock's answer timeout is 3 s
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["end_reason"] == "fault" and "/lkv/vehicle_dynamics" in summary["fault"]
+    assert not _node_processes()
+
+
+def test_mismatched_policy_stops_the_run_at_start(tmp_path):
+    from policy_tools.defaults import default_policy
+
+    lcv_policy = str(default_policy("lcv", progress=False))
+    r = _run(["--lkv-policy", lcv_policy, "--seed", "0", "--out", str(tmp_path / "run")], _env(), timeout=60)
+    assert r.returncode == 2
+    assert "lkv-sdp_driver could not start" in r.stderr and "is an LCV policy" in r.stderr
+    assert not _node_processes()
+    r = _run(["--lcv", "gt", "--lkv", "idm", "--decision-dt", "0.07", "--out", str(tmp_path / "r2")], _env(), timeout=60)
+    assert r.returncode == 2 and "decision_dt" in r.stderr
+    assert not _node_processes()
+
+
+def test_colcon_build(tmp_path):
+    colcon = shutil.which("colcon") or str(Path(sys.executable).parent / "colcon")
+    if not Path(colcon).exists():
+        pytest.skip("colcon is not installed (pip install colcon-core colcon-python-setup-py colcon-ros)")
+    ws = tmp_path / "ws"
+    shutil.copytree(REPO / "ros2_ws" / "src", ws / "src")
+    r = subprocess.run([colcon, "build"], cwd=ws, capture_output=True, text=True, timeout=300, env=_env())
+    assert r.returncode == 0, r.stdout + r.stderr
+    lib = ws / "install" / "lane_change_sim" / "lib" / "lane_change_sim"
+    for exe in ("sim_clock", "vehicle_dynamics", "sdp_driver", "idm_driver", "gt_driver", "scenario_supervisor"):
+        assert (lib / exe).is_file(), exe
+    assert (ws / "install" / "lane_change_sim" / "share" / "ament_index" / "resource_index" / "packages"
+            / "lane_change_sim").is_file()
