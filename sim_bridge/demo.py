@@ -1,12 +1,17 @@
-"""``make demo``: an SDP-vs-SDP lane change with the default policies (solved and cached on first use).
+"""``make demo``: the networked SDP-vs-SDP lane change.
 
-It runs the scenario in the simulation core and writes ``bags/demo/summary.json`` and a trajectory
-figure.  (The networked ROS 2 run with its MCAP bag and Rerun recording replaces this once the node
-suite exists; see the README.)
+It solves (or finds cached) the default LKV and LCV policies, runs the scenario as separate ROS 2
+processes over DDS with ``ros2_ws/launch/run_scenario.sh`` (lockstep clock, two vehicles, two SDP
+drivers, supervisor), and prints where the outputs are: the run's ``summary.json`` and, from the
+in-process core with the same seed, a trajectory figure (the two must agree).
 """
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 from policy_tools.defaults import default_policy
@@ -14,6 +19,8 @@ from policy_tools.defaults import default_policy
 from .core.scenario import ScenarioConfig
 from .evaluation import report
 from .evaluation.batch import run_one
+
+REPO = Path(__file__).resolve().parent.parent
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -23,15 +30,26 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     for role in ("lkv", "lcv"):
         print(f"{role.upper()} policy: {default_policy(role)}")
-    run = run_one("sdp", "sdp", a.seed, ScenarioConfig(), keep_trace=True)
-    summary = report.write_summary(run, a.out)
+    env = dict(os.environ)
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env["PATH"] = f"{Path(sys.executable).parent}:{env.get('PATH', '')}"
+    print(f"networked run: ROS_DOMAIN_ID={env.get('ROS_DOMAIN_ID', '0')}, discovery {env['ROS_AUTOMATIC_DISCOVERY_RANGE']}")
+    rc = subprocess.call(["bash", str(REPO / "ros2_ws" / "launch" / "run_scenario.sh"), "--lkv", "sdp", "--lcv", "sdp",
+                          "--seed", str(a.seed), "--out", str(a.out)], env=env)
+    if not (a.out / "summary.json").is_file():
+        print(f"the networked run failed (exit {rc}); node logs are in {a.out}/logs", file=sys.stderr)
+        return rc or 1
+    summary = json.loads((a.out / "summary.json").read_text())
+    core = run_one("sdp", "sdp", a.seed, ScenarioConfig(), keep_trace=True)
     png = a.out / "trajectories.png"
-    report.plot_run(run, png, f"SDP LKV vs SDP LCV, seed {a.seed}")
-    m = run["metrics"]
-    print(f"run ended: {run['end_reason']} after {run['duration']:.1f} s; collision {run['collision']}, "
-          f"lane change at {run['lane_change_time']} s; min distance {m['min_distance']:.2f} m")
-    print(f"wrote {summary} and {png}")
-    return 0
+    report.plot_run(core, png, f"SDP LKV vs SDP LCV, seed {a.seed} (simulation core)")
+    dx = max(abs(summary["final"][r][f] - core["final"][r][f]) for r in ("lkv", "lcv") for f in ("x", "y", "vx", "vy"))
+    m = summary["metrics"]
+    print(f"run ended: {summary['end_reason']} after {summary['duration']:.2f} s; collision {summary['collision']}, "
+          f"lane change at {summary['lane_change_time']} s, min distance {m['min_distance']:.2f} m")
+    print(f"networked run vs in-process core: final states differ by {dx:.1e}")
+    print(f"outputs: {a.out}/summary.json, {png}, node logs in {a.out}/logs")
+    return rc
 
 
 if __name__ == "__main__":
