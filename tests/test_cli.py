@@ -6,12 +6,11 @@ import subprocess
 import sys
 
 import yaml
+from conftest import small_config
+from test_readers import raw_fields, scenario_rows
 
 from policy_tools.cli import parser
 from policy_tools.policy import load_policy
-
-from conftest import small_config
-from test_readers import raw_fields, scenario_rows
 
 
 def run(*args: str) -> subprocess.CompletedProcess:

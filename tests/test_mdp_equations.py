@@ -3,13 +3,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import small_config
 
 from policy_tools.grid import Axis
 from policy_tools.mdp import ConfigError, MDPConfig, next_state, safety_cost, stage_cost
 from policy_tools.solver import Operator, initial_policy, policy_iteration
 from policy_tools.tpm import Samples, build
-
-from conftest import small_config
 
 
 def tiny_tpm(role: str, ax: float = 0.0, ay: float = 0.0, n: int = 50):

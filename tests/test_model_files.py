@@ -6,6 +6,7 @@ import zipfile
 
 import numpy as np
 import pytest
+from conftest import small_config
 
 from policy_tools import load_policy, npzfile
 from policy_tools.defaults import check_defaults, tpm_path
@@ -13,8 +14,6 @@ from policy_tools.mdp import MDPConfig
 from policy_tools.npzfile import ModelFileError
 from policy_tools.policy import Policy
 from policy_tools.tpm import TPM, Samples, build
-
-from conftest import small_config
 
 
 @pytest.fixture()

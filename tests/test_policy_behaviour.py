@@ -3,13 +3,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import REPO, small_config
 
 from policy_tools.mdp import MDPConfig
 from policy_tools.policy import Policy
 from policy_tools.solver import policy_iteration
 from policy_tools.tpm import TPM, Samples, build
-
-from conftest import REPO, small_config
 
 # states in the middle of a lane change: the LCV beside the LKV, moving in (Y_rel 2.5 -> 0)
 PROBE = np.array([[x, 2.5, v, -0.75, 0.0] for x in (-2.0, 0.0, 2.0) for v in (-0.5, 0.0, 0.5)])

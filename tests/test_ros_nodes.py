@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import REPO
 
 rclpy = pytest.importorskip("rclpy", reason="ROS 2 (rclpy) is not installed: pip install -e '.[ros]'")
@@ -173,3 +172,57 @@ def test_colcon_build(tmp_path):
         assert (lib / exe).is_file(), exe
     assert (ws / "install" / "lane_change_sim" / "share" / "ament_index" / "resource_index" / "packages"
             / "lane_change_sim").is_file()
+
+
+def _sh(*cmd: str) -> subprocess.CompletedProcess:
+    return subprocess.run(list(cmd), capture_output=True, text=True, timeout=30)
+
+
+@pytest.fixture()
+def two_hosts():
+    """Two network namespaces joined by a veth pair, 198.51.100.1 and 198.51.100.2; deleted afterwards."""
+    if os.geteuid() != 0 or not shutil.which("ip"):
+        pytest.skip("network namespaces need root and iproute2")
+    tag = f"lcs{os.getpid() % 100000}"
+    a, b = f"{tag}a", f"{tag}b"
+    if _sh("ip", "netns", "add", a).returncode:
+        pytest.skip("ip netns add is not permitted here")
+    try:
+        assert _sh("ip", "netns", "add", b).returncode == 0
+        assert _sh("ip", "link", "add", f"{tag}x", "type", "veth", "peer", "name", f"{tag}y").returncode == 0
+        for ns, dev, addr in ((a, f"{tag}x", "198.51.100.1/24"), (b, f"{tag}y", "198.51.100.2/24")):
+            assert _sh("ip", "link", "set", dev, "netns", ns).returncode == 0
+            assert _sh("ip", "-n", ns, "addr", "add", addr, "dev", dev).returncode == 0
+            assert _sh("ip", "-n", ns, "link", "set", dev, "up").returncode == 0
+            assert _sh("ip", "-n", ns, "link", "set", "lo", "up").returncode == 0
+        yield a, b
+    finally:
+        _sh("ip", "netns", "del", a)
+        _sh("ip", "netns", "del", b)
+
+
+def test_two_hosts_over_a_veth(tmp_path, two_hosts):
+    """The LKV's processes on one host, the LCV's and the clock/supervisor on the other."""
+    from sim_bridge.core.scenario import ScenarioConfig
+    from sim_bridge.evaluation.batch import run_one
+
+    host_a, host_b = two_hosts
+    env = _env()
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"  # inside the namespaces: only lo and the veth exist
+    def start(ns: str, groups: str, out: Path) -> subprocess.Popen:
+        return subprocess.Popen(["ip", "netns", "exec", ns, "bash", str(SCRIPT), "--network", "--only", groups,
+                                 "--seed", "5", "--out", str(out), "--start-delay", "3"], env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    pa = start(host_a, "lkv", tmp_path / "a")
+    pb = start(host_b, "core,lcv", tmp_path / "b")
+    rc_b = pb.wait(timeout=120)
+    rc_a = pa.wait(timeout=30)
+    direct = run_one("sdp", "sdp", 5, ScenarioConfig())
+    assert rc_b == {"completed": 0, "collision": 10, "timeout": 11}[direct["end_reason"]], pb.stderr.read()
+    assert rc_a == 0, pa.stderr.read()
+    summary = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert summary["steps"] == direct["steps"]
+    for role in ("lkv", "lcv"):
+        for f in ("x", "y", "vx", "vy"):
+            assert summary["final"][role][f] == pytest.approx(direct["final"][role][f], abs=1e-9)
+    assert not _node_processes()

@@ -8,8 +8,17 @@ import pytest
 
 from policy_tools.mdp import next_state
 from sim_bridge.core import metrics
-from sim_bridge.core.drivers import (GtDriver, GtParams, IdmDriver, IdmParams, Observation, ScriptedDriver,
-                                     gt_payoff, idm_acceleration, relative_state)
+from sim_bridge.core.drivers import (
+    GtDriver,
+    GtParams,
+    IdmDriver,
+    IdmParams,
+    Observation,
+    ScriptedDriver,
+    gt_payoff,
+    idm_acceleration,
+    relative_state,
+)
 from sim_bridge.core.scenario import ScenarioConfig, Simulation, initial_conditions
 from sim_bridge.core.vehicle import PointMass, SingleTrack, VehicleState
 

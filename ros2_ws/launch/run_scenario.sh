@@ -30,7 +30,8 @@ options:
   --realtime [SPEED]       pace the clock to the wall clock (default lockstep)
   --network                discover peers on the network (sets ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET)
   --start-delay S          hold step 0 for S wall seconds so observers are discovered (default 2)
-  --only GROUP             start only: lkv (its dynamics and driver), lcv, or core (clock and supervisor)
+  --only GROUPS            start only some of: lkv (its dynamics and driver), lcv, core (clock and
+                           supervisor), comma-separated; e.g. one host runs --only lkv, the other --only core,lcv
 EOF
 }
 
@@ -108,7 +109,8 @@ driver_args() {  # role kind policy
   [ "$2" = sdp ] && [ -n "$3" ] && a+=(-p "policy:=$3")
   printf '%s\n' "${a[@]}"
 }
-if [ "$ONLY" = all ] || [ "$ONLY" = core ]; then
+want() { [ "$ONLY" = all ] || [[ ",$ONLY," == *",$1,"* ]]; }
+if want core; then
   start scenario_supervisor scenario_supervisor "${COMMON[@]}" -p "seed:=$SEED" -p "condition:=$CONDITION" \
     -p "t_max:=$DURATION" -p "decision_dt:=$DECISION_DT" -p "vehicle_model:=$MODEL" -p "out:=$OUT" \
     -p "lkv_model:=$LKV${LKV_POLICY:+:$LKV_POLICY}" -p "lcv_model:=$LCV${LCV_POLICY:+:$LCV_POLICY}"
@@ -116,7 +118,7 @@ if [ "$ONLY" = all ] || [ "$ONLY" = core ]; then
     -p "hold_start_s:=$START_DELAY"
 fi
 for role in lkv lcv; do
-  [ "$ONLY" = all ] || [ "$ONLY" = "$role" ] || continue
+  want "$role" || continue
   kind=$LKV; policy=$LKV_POLICY
   [ $role = lcv ] && { kind=$LCV; policy=$LCV_POLICY; }
   start "$role-vehicle_dynamics" vehicle_dynamics -r "__ns:=/$role" "${COMMON[@]}" -p "vehicle_model:=$MODEL"
@@ -144,7 +146,7 @@ while [ -z "$status" ]; do
       status=20; break
     fi
   done
-  if [ "$ONLY" != all ] && [ "$ONLY" != core ] && [ -z "$status" ]; then
+  if ! want core && [ -z "$status" ]; then
     running=0; for pid in "${PIDS[@]}"; do [ "$pid" != 0 ] && kill -0 "$pid" 2>/dev/null && running=1; done
     [ $running = 0 ] && status=0
   fi

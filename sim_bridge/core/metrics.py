@@ -16,7 +16,6 @@ import numpy as np
 
 from .vehicle import LENGTH, WIDTH
 
-
 Polygon = list[tuple[float, float]]
 
 

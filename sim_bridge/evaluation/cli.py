@@ -106,7 +106,7 @@ def _figures(a, results, rows, cfg: ScenarioConfig, out: Path) -> None:
 
 def _sweeps(a, cfg: ScenarioConfig, out: Path) -> None:
     """Figs. 10-11: the swept vehicle's mean velocity profile over 50 seeds for each character weight."""
-    from policy_tools.defaults import config_path, solve_to_policy, tpm_path, cache_dir
+    from policy_tools.defaults import cache_dir, config_path, solve_to_policy, tpm_path
     from policy_tools.mdp import MDPConfig
     from policy_tools.tpm import TPM
 

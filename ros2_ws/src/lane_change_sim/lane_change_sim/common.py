@@ -98,6 +98,18 @@ def status_state(d: DiagnosticArray) -> str:
     return ""
 
 
+END_STATES = ("collision", "completed", "timeout", "fault")
+
+
+def stop_on_run_end(node: Node) -> None:
+    """Make ``node`` exit (code 0) once the supervisor or the clock reports the end of the run."""
+    def on_status(d: DiagnosticArray) -> None:
+        if status_state(d) in END_STATES and getattr(node, "exit_code", None) is None:
+            node.exit_code = 0
+    node.create_subscription(DiagnosticArray, "/run/status", on_status, RELIABLE)
+    node.create_subscription(DiagnosticArray, "/sim_clock/status", on_status, RELIABLE)
+
+
 def json_msg(obj: Any) -> String:
     return String(data=json.dumps(obj, sort_keys=True))
 

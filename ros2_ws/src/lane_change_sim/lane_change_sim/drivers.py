@@ -18,7 +18,19 @@ from std_msgs.msg import String
 from sim_bridge.core.drivers import Command, GtDriver, GtParams, IdmDriver, IdmParams, Observation, SdpDriver
 from sim_bridge.core.scenario import ScenarioConfig, Sensor
 
-from .common import LATCHED, RELIABLE, ROLES, StartupError, accel_msg, declare, dt_to_ns, from_odometry, run, step_of
+from .common import (
+    LATCHED,
+    RELIABLE,
+    ROLES,
+    StartupError,
+    accel_msg,
+    declare,
+    dt_to_ns,
+    from_odometry,
+    run,
+    step_of,
+    stop_on_run_end,
+)
 
 
 class DriverNode(Node):
@@ -48,6 +60,7 @@ class DriverNode(Node):
         self.create_subscription(String, "/run/initial_conditions", self._on_initial, LATCHED)
         for r in ROLES:
             self.create_subscription(Odometry, f"/{r}/odom", lambda m, r=r: self._on_odom(r, m), RELIABLE)
+        stop_on_run_end(self)
 
     def make_driver(self):
         raise NotImplementedError

@@ -23,8 +23,21 @@ from sim_bridge.core.drivers import Command
 from sim_bridge.core.scenario import CONDITIONS, InitialConditions, ScenarioConfig, Trace, initial_conditions, summarize
 from sim_bridge.core.vehicle import LENGTH, WIDTH
 
-from .common import (EXIT_CODES, LATCHED, RELIABLE, ROLES, declare, dt_to_ns, from_odometry, json_msg, run,
-                     status_msg, status_state, step_of, stamp)
+from .common import (
+    EXIT_CODES,
+    LATCHED,
+    RELIABLE,
+    ROLES,
+    declare,
+    dt_to_ns,
+    from_odometry,
+    json_msg,
+    run,
+    stamp,
+    status_msg,
+    status_state,
+    step_of,
+)
 
 
 class ScenarioSupervisor(Node):

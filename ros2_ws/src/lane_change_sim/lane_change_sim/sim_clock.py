@@ -17,11 +17,24 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
 from nav_msgs.msg import Odometry
-from rclpy.clock import Clock as RclClock, ClockType
+from rclpy.clock import Clock as RclClock
+from rclpy.clock import ClockType
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
-from .common import EXIT_CODES, RELIABLE, ROLES, declare, dt_to_ns, run, stamp, status_msg, status_state, step_of
+from .common import (
+    END_STATES,
+    EXIT_CODES,
+    RELIABLE,
+    ROLES,
+    declare,
+    dt_to_ns,
+    run,
+    stamp,
+    status_msg,
+    status_state,
+    step_of,
+)
 
 OWNERS = {"lkv/odom": "/lkv/vehicle_dynamics", "lcv/odom": "/lcv/vehicle_dynamics", "lkv/cmd": "the LKV's driver",
           "lcv/cmd": "the LCV's driver", "run/status": "/scenario_supervisor"}
@@ -67,7 +80,7 @@ class SimClock(Node):
 
     def _on_status(self, d: DiagnosticArray) -> None:
         state = status_state(d)
-        if state in ("collision", "completed", "timeout", "fault") and self.exit_code is None:
+        if state in END_STATES and self.exit_code is None:
             self.get_logger().info(f"run ended by the supervisor: {d.status[0].message}")
             self.exit_code = EXIT_CODES[state]
             return

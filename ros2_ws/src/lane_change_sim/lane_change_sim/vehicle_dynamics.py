@@ -18,7 +18,7 @@ from std_msgs.msg import String
 from sim_bridge.core.scenario import InitialConditions
 from sim_bridge.core.vehicle import make_vehicle
 
-from .common import LATCHED, RELIABLE, ROLES, accel_msg, declare, dt_to_ns, run, step_of, to_odometry
+from .common import LATCHED, RELIABLE, ROLES, accel_msg, declare, dt_to_ns, run, step_of, stop_on_run_end, to_odometry
 
 
 class VehicleDynamics(Node):
@@ -41,6 +41,7 @@ class VehicleDynamics(Node):
         self.create_subscription(String, "/run/initial_conditions", self._on_initial, LATCHED)
         self.create_subscription(Clock, "/clock", self._on_clock, RELIABLE)
         self.create_subscription(AccelStamped, "cmd", self._on_cmd, RELIABLE)
+        stop_on_run_end(self)
 
     def _on_initial(self, msg: String) -> None:
         if self.model is not None:
