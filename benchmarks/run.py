@@ -148,9 +148,52 @@ def bench_evaluation(lines: list[str]) -> None:
     lines.append("")
 
 
+
+
+def bench_ros(lines: list[str]) -> None:
+    """Lockstep steps/s of the full node graph and the real-time factor of a 20 s scenario, against a bare
+    DDS ping-pong of the same process layout (1 clock, 5 repliers) in the same run."""
+    import signal
+    import tempfile
+
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(150 + os.getpid() % 50))
+    env["PATH"] = f"{Path(sys.executable).parent}:{env['PATH']}"
+    echoes = [subprocess.Popen([sys.executable, "-m", "benchmarks.pingpong", "echo", str(i)], cwd=ROOT, env=env)
+              for i in range(5)]
+    try:
+        out = subprocess.run([sys.executable, "-m", "benchmarks.pingpong", "clock", "5", "2000"], cwd=ROOT, env=env,
+                             capture_output=True, text=True, timeout=300).stdout
+        ping = json.loads(out.strip().splitlines()[-1])
+    finally:
+        for p in echoes:
+            p.send_signal(signal.SIGINT)
+            p.wait(timeout=10)
+    lines += ["## Networked simulator (lockstep over DDS, all processes on this machine)", "",
+              "| job | steps | wall s | steps/s | real-time factor | ratio to ping-pong |", "|---|---|---|---|---|---|"]
+    lines.append(f"| bare DDS ping-pong, 1 clock + 5 repliers (baseline) | {ping['ticks']} | {ping['wall_s']:.1f} | "
+                 f"{ping['ticks_per_s']:.0f} | - | 1.0 |")
+    with tempfile.TemporaryDirectory() as tmp:
+        # seed 2 of IDM/GT runs into the 20 s time limit: a full-length scenario
+        subprocess.run(["bash", str(ROOT / "ros2_ws/launch/run_scenario.sh"), "--lkv", "idm", "--lcv", "gt", "--seed",
+                        str(_full_length_seed()), "--out", tmp], env=env, capture_output=True, timeout=600)
+        st = json.loads((Path(tmp) / "clock_stats.json").read_text())
+    lines.append(f"| full graph: 2 vehicles, 2 drivers, supervisor, clock (20 s scenario, dt 0.05) | {st['steps']} | "
+                 f"{st['wall_s']:.1f} | {st['steps_per_s']:.0f} | {st['real_time_factor']:.1f} | "
+                 f"{st['steps_per_s'] / ping['ticks_per_s']:.2f} |")
+    print("\n".join(lines[-2:]), flush=True)
+    lines.append("")
+
+
+def _full_length_seed() -> int:
+    from sim_bridge.core.scenario import ScenarioConfig
+    from sim_bridge.evaluation.batch import run_one
+
+    return next(s for s in range(100) if run_one("idm", "gt", s, ScenarioConfig())["end_reason"] == "timeout")
+
+
 def main() -> int:
     lines = ["# Benchmarks", "", f"Measured {time.strftime('%Y-%m-%d')} on {os.cpu_count()} cores.", ""]
-    for bench in (bench_default_solves, bench_baselines, bench_lookup, bench_evaluation):
+    for bench in (bench_default_solves, bench_baselines, bench_lookup, bench_evaluation, bench_ros):
         bench(lines)
     OUT.write_text("\n".join(lines) + "\n")
     print(f"wrote {OUT}")

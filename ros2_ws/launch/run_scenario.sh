@@ -115,7 +115,7 @@ if want core; then
     -p "t_max:=$DURATION" -p "decision_dt:=$DECISION_DT" -p "vehicle_model:=$MODEL" -p "out:=$OUT" \
     -p "lkv_model:=$LKV${LKV_POLICY:+:$LKV_POLICY}" -p "lcv_model:=$LCV${LCV_POLICY:+:$LCV_POLICY}"
   start sim_clock sim_clock "${COMMON[@]}" -p "mode:=$MODE" -p "speed:=$SPEED" -p "t_max:=$DURATION" \
-    -p "hold_start_s:=$START_DELAY"
+    -p "hold_start_s:=$START_DELAY" -p "stats_file:=$OUT/clock_stats.json"
 fi
 for role in lkv lcv; do
   want "$role" || continue

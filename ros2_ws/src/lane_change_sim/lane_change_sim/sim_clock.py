@@ -12,7 +12,9 @@ with code 20.  When the supervisor reports the end of the run, the clock exits w
 """
 from __future__ import annotations
 
+import json
 import time
+from pathlib import Path
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
@@ -52,6 +54,7 @@ class SimClock(Node):
         self.hold_start = declare(self, "hold_start_s", 2.0, "wall time step 0 is held so that observers "
                                   "(recorders, viewers, tests) are discovered before the run moves", 0.0, 60.0)
         self.t_max = declare(self, "t_max", 20.0, "simulated time limit, s (a safety net: the supervisor ends runs)", 0.1, 3600.0)
+        self.stats_file = declare(self, "stats_file", "", "write steps, wall time and steps/s here at the end ('' = no)")
         self.dt_ns = dt_to_ns(self.dt)
         humans = {h.strip() for h in human.split(",") if h.strip()}
         self.topics = [f"{r}/odom" for r in ROLES] + [f"{r}/cmd" for r in ROLES if r not in humans] + ["run/status"]
@@ -95,10 +98,19 @@ class SimClock(Node):
             return
         if (self.k + 1) * self.dt > self.t_max + 1e-9:
             return
+        if self.k == 0:
+            self.first_tick = time.monotonic()
         self.k += 1
         self.last_tick = time.monotonic()
         self.waiting_since = self.last_tick
         self._publish()
+
+    def destroy_node(self) -> None:
+        if self.stats_file and self.k > 0:
+            wall = self.last_tick - self.first_tick
+            Path(self.stats_file).write_text(json.dumps({"steps": self.k, "wall_s": wall, "steps_per_s": self.k / wall,
+                                                         "real_time_factor": self.k * self.dt / wall, "mode": self.mode}))
+        super().destroy_node()
 
     def _watchdog(self) -> None:
         if self.exit_code is not None:
