@@ -70,6 +70,7 @@ export RCUTILS_COLORIZED_OUTPUT=0
 
 HERE="$(cd "$(dirname "$0")" && pwd)"
 REPO="$(cd "$HERE/../.." && pwd)"
+PARAMS="${PARAMS_FILE:-$HERE/../src/lane_change_sim/config/lane_change_sim.yaml}"
 exe() {  # the command that runs executable $1
   if command -v ros2 >/dev/null 2>&1 && ros2 pkg prefix lane_change_sim >/dev/null 2>&1; then
     echo "ros2 run lane_change_sim $1"
@@ -89,7 +90,7 @@ start() {  # start NAME EXE ARGS...
   cmd="$(exe "$2")" || exit 2
   shift 2
   # shellcheck disable=SC2086
-  $cmd --ros-args --log-level "${LOG_LEVEL:-warn}" -p use_sim_time:=true "$@" >"$OUT/logs/$name.log" 2>&1 &
+  $cmd --ros-args --log-level "${LOG_LEVEL:-warn}" --params-file "$PARAMS" -p use_sim_time:=true "$@" >"$OUT/logs/$name.log" 2>&1 &
   NAMES+=("$name"); PIDS+=("$!")
 }
 stop_all() {
