@@ -219,6 +219,15 @@ def _improve(VI, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own,
                             out_pol[i, j, k, l, m] = pol[m]
 
 
+@nb.njit(inline="always")
+def _vx_interp(flat, idx, fk, sk):
+    """Linear interpolation along vX' between flat[idx] and the next vX node (sk further on)."""
+    v = flat[idx]
+    if fk != 0.0:
+        v = (1.0 - fk) * v + fk * flat[idx + sk]
+    return v
+
+
 @nb.njit(parallel=True, cache=True, fastmath=True)
 def _expect(VI, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, act_ax, act_ay, w_ax, w_ay,
             sup_n, sup_w, sup_p, policy, out_v):
@@ -273,10 +282,7 @@ def _expect(VI, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, 
                                         continue
                                     for c in range(nc):
                                         off = (xi[c] * NY + yj[c]) * NV * sk + (l0 + cl) * NI
-                                        v = flat[base[m] + off + koff[wx, m]]
-                                        fk = kfr[wx, m]
-                                        if fk != 0.0:
-                                            v = (1.0 - fk) * v + fk * flat[base[m] + off + koff[wx, m] + sk]
+                                        v = _vx_interp(flat, base[m] + off + koff[wx, m], kfr[wx, m], sk)
                                         acc[m] += p * wl * wc[c] * v
                             continue
                         yi = ayi_m[0] if vy_own else w_ay[w]
@@ -290,11 +296,7 @@ def _expect(VI, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, 
                                 coef = p * wl * wc[c]
                                 off = (xi[c] * NY + yj[c]) * NV * sk + (l0 + cl) * NI
                                 for m in range(NI):
-                                    v = flat[base[m] + off + koff[wx, m]]
-                                    fk = kfr[wx, m]
-                                    if fk != 0.0:
-                                        v = (1.0 - fk) * v + fk * flat[base[m] + off + koff[wx, m] + sk]
-                                    acc[m] += coef * v
+                                    acc[m] += coef * _vx_interp(flat, base[m] + off + koff[wx, m], kfr[wx, m], sk)
                     for m in range(NI):
                         out_v[i, j, k, l, m] = acc[m]
 
