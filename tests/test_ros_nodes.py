@@ -124,7 +124,7 @@ def test_networked_run_matches_the_core_step_for_step(tmp_path, lkv, lcv, seed):
 def test_killed_vehicle_ends_the_run_naming_it(tmp_path):
     env = _env()
     out = tmp_path / "run"
-    p = subprocess.Popen(["bash", str(SCRIPT), "--seed", "1", "--duration", "600", "--realtime", "0.5", "--out", str(out)], env=env,
+    p = subprocess.Popen(["bash", str(SCRIPT), "--seed", "1", "--duration", "600", "--realtime", "0.2", "--out", str(out)], env=env,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     pid = None
     deadline = time.monotonic() + 60
@@ -135,7 +135,7 @@ def test_killed_vehicle_ends_the_run_naming_it(tmp_path):
                 if "vehicle_dynamics" in line and "__ns:=/lkv" in line:
                     pid = int(line.split()[0])
     assert pid is not None
-    time.sleep(6.0)  # past the clock's start hold: the run is moving
+    time.sleep(5.0)  # past the clock's start hold: the run is moving (5 s of wall time = 1 s simulated)
     killed_at = time.monotonic()
     os.kill(pid, signal.SIGKILL)
     rc = p.wait(timeout=60)

@@ -1,17 +1,12 @@
-# Default parameters of the lane_change_sim nodes (run_scenario.sh passes this file to every node;
-# its own options override it).  Keys: /** applies to all nodes, /<ns>/<node> to one.
-/**:
-  ros__parameters:
-    dt: 0.05            # s, simulation step
-    decision_dt: 0.1    # s, decision period of every driver
+# Default parameters of the lane_change_sim nodes that run_scenario.sh does not set itself (it passes
+# this file to every node; set PARAMS_FILE to use another).  The script's options (dt, decision_dt,
+# seed, mode, ...) are given with -p and are therefore not repeated here.
 /sim_clock:
   ros__parameters:
-    mode: lockstep
     answer_timeout_s: 3.0
     startup_timeout_s: 60.0
 /scenario_supervisor:
   ros__parameters:
-    t_max: 20.0
     lane_width: 3.5
 /lkv/sdp_driver:
   ros__parameters:
