@@ -28,12 +28,13 @@ def _axis_arg(name: str):
 def _cmd_build_tpm(a: argparse.Namespace) -> int:
     from .defaults import build_tpm_from
 
-    if not (a.ngsim or a.commonroad):
-        raise SystemExit("build-tpm: give at least one source (--ngsim FILE or --commonroad FILE_OR_DIR)")
+    if not (a.ngsim or a.commonroad or a.bag):
+        raise SystemExit("build-tpm: give at least one source (--ngsim FILE, --commonroad FILE_OR_DIR or --bag DIR)")
     settings = ExtractSettings(smooth_window_s=a.smooth_window)
     sm = Smoothing(kappa=a.kappa, kappa_nb=a.kappa_nb, sigma_bins=a.sigma_bins, uniform_prior=a.uniform_prior)
     out_ay = a.ay if a.role == "lkv" else None
-    tpm = build_tpm_from(a.role, a.ngsim, a.commonroad, a.step, settings, sm, (a.x_rel, a.y_rel, a.vx_rel), a.ax, out_ay)
+    tpm = build_tpm_from(a.role, a.ngsim, a.commonroad, a.step, settings, sm, (a.x_rel, a.y_rel, a.vx_rel), a.ax, out_ay,
+                         bags=a.bag)
     tpm.save(a.out)
     p = tpm.provenance
     print(f"wrote {a.out}: {a.role} TPM from {p['interactions']} interactions, {p['samples']} samples, "
@@ -123,6 +124,8 @@ def parser() -> argparse.ArgumentParser:
                    help="NGSIM trajectory files (raw .txt, 18-column CSV or the 25-column data.transportation.gov export)")
     b.add_argument("--commonroad", nargs="+", default=[], metavar="FILE_OR_DIR",
                    help="CommonRoad scenario XML files (2020a/2018b) or folders of them")
+    b.add_argument("--bag", nargs="+", default=[], metavar="DIR",
+                   help="bags recorded by this simulator's mcap_recorder (e.g. human-driven runs)")
     b.add_argument("--out", required=True, help="TPM file to write (.npz)")
     b.add_argument("--step", type=float, default=0.5, help="time step of the MDP the TPM is for, s (default 0.5)")
     b.add_argument("--x-rel", type=_axis_arg("x_rel"), default=DEFAULT_COND_AXES[0], metavar="LO,HI,N",

@@ -46,9 +46,9 @@ def config_path(role: str, character: str = "") -> Path:
 def build_tpm_from(role: str, ngsim: list[str], commonroad: list[str], step_s: float = STEP_S,
                    settings: ExtractSettings = ExtractSettings(), smoothing: Smoothing = Smoothing(),
                    cond_axes: tuple[Axis, Axis, Axis] = DEFAULT_COND_AXES, out_ax: Axis = DEFAULT_OUT_AX,
-                   out_ay: Axis | None = None, root: Path | None = None) -> TPM:
+                   out_ay: Axis | None = None, root: Path | None = None, bags: list[str] = ()) -> TPM:
     """Read the sources, extract interactions and build the role's TPM with full provenance."""
-    interactions, records = collect(ngsim, commonroad, settings, root)
+    interactions, records = collect(ngsim, commonroad, settings, root, bags)
     samples = tpm_samples(interactions, role, step_s)
     prov: dict[str, Any] = {
         "built_by": f"policy_tools {__version__}",

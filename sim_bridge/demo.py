@@ -2,7 +2,8 @@
 
 It solves (or finds cached) the default LKV and LCV policies, runs the scenario as separate ROS 2
 processes over DDS with ``ros2_ws/launch/run_scenario.sh`` (lockstep clock, two vehicles, two SDP
-drivers, supervisor), and prints where the outputs are: the run's ``summary.json`` and, from the
+drivers, supervisor, MCAP recorder), and prints where the outputs are: the run's bag folder (rosbag2:
+``metadata.yaml`` and the ``.mcap``) with its ``summary.json`` and Rerun recording ``run.rrd``, and, from the
 in-process core with the same seed, a trajectory figure (the two must agree).
 """
 from __future__ import annotations
@@ -12,6 +13,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from policy_tools.defaults import default_policy
@@ -26,8 +28,9 @@ REPO = Path(__file__).resolve().parent.parent
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--seed", type=int, default=7)
-    p.add_argument("--out", type=Path, default=Path("bags/demo"))
+    p.add_argument("--out", type=Path, help="bag folder to create (default bags/demo-<date>-<time>)")
     a = p.parse_args(argv)
+    a.out = a.out or Path("bags") / f"demo-{time.strftime('%Y%m%d-%H%M%S')}"
     for role in ("lkv", "lcv"):
         print(f"{role.upper()} policy: {default_policy(role)}")
     env = dict(os.environ)
@@ -48,7 +51,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"run ended: {summary['end_reason']} after {summary['duration']:.2f} s; collision {summary['collision']}, "
           f"lane change at {summary['lane_change_time']} s, min distance {m['min_distance']:.2f} m")
     print(f"networked run vs in-process core: final states differ by {dx:.1e}")
-    print(f"outputs: {a.out}/summary.json, {png}, node logs in {a.out}/logs")
+    print(f"outputs: the bag {a.out}/ (metadata.yaml, {a.out.name}_0.mcap), {a.out}/summary.json, {png}, "
+          f"node logs in {a.out}/logs")
+    rrd = a.out / "run.rrd"
+    if rrd.is_file():
+        print(f"Rerun recording: {rrd}\n  open it with `.venv/bin/rerun {rrd}`, or in a browser with "
+              f"`.venv/bin/rerun --serve-web {rrd}` (then http://127.0.0.1:9090)")
+    print(f"replay it onto DDS: .venv/bin/bag_player {a.out} --rate 1")
     return rc
 
 

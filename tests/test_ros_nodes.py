@@ -18,82 +18,18 @@ import pytest
 from conftest import REPO
 
 rclpy = pytest.importorskip("rclpy", reason="ROS 2 (rclpy) is not installed: pip install -e '.[ros]'")
-
-SCRIPT = REPO / "ros2_ws" / "launch" / "run_scenario.sh"
-_domain = [int(os.environ.get("ROS_DOMAIN_ID", "100")) % 50 + 120]
-
-
-def _env() -> dict[str, str]:
-    _domain[0] += 1
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(_domain[0]))
-    env["PATH"] = f"{Path(sys.executable).parent}:{env['PATH']}"
-    return env
-
-
-def _node_processes() -> list[str]:
-    out = subprocess.run(["ps", "-ww", "-eo", "pid,args"], capture_output=True, text=True).stdout
-    names = ("sim_clock", "vehicle_dynamics", "_driver", "scenario_supervisor")
-    return [ln for ln in out.splitlines() if any(n in ln for n in names) and "--ros-args" in ln]
-
-
-class Recorder:
-    """An independent rclpy subscriber: /clock and both vehicles' odometry."""
-
-    def __init__(self, domain: int) -> None:
-        from nav_msgs.msg import Odometry
-        from rosgraph_msgs.msg import Clock
-
-        os.environ["ROS_DOMAIN_ID"] = str(domain)
-        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-        self.ctx = rclpy.context.Context()
-        rclpy.init(context=self.ctx)
-        self.node = rclpy.create_node("test_recorder", context=self.ctx)
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
-
-        qos = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE)
-        self.clock: list[int] = []
-        self.odom: dict[str, dict[int, tuple[float, float, float, float]]] = {"lkv": {}, "lcv": {}}
-        self.node.create_subscription(Clock, "/clock", lambda m: self.clock.append(m.clock.sec * 10**9 + m.clock.nanosec), qos)
-        for r in ("lkv", "lcv"):
-            self.node.create_subscription(Odometry, f"/{r}/odom", lambda m, r=r: self._odom(r, m), qos)
-        self.ex = rclpy.executors.SingleThreadedExecutor(context=self.ctx)
-        self.ex.add_node(self.node)
-        self.stop = False
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
-
-    def _odom(self, role, m) -> None:
-        from lane_change_sim.common import from_odometry
-
-        k = round((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec) / 50_000_000)
-        s = from_odometry(m)
-        self.odom[role][k] = (s.x, s.y, s.vx, s.vy)
-
-    def _spin(self) -> None:
-        while not self.stop:
-            self.ex.spin_once(timeout_sec=0.05)
-
-    def close(self) -> None:
-        self.stop = True
-        self.thread.join()
-        self.node.destroy_node()
-        rclpy.shutdown(context=self.ctx)
-
-
-def _run(args: list[str], env: dict[str, str], timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run(["bash", str(SCRIPT), *args], env=env, capture_output=True, text=True, timeout=timeout)
-
+from ros_helpers import SCRIPT, Listener, node_processes, ros_env, run_script  # noqa: E402
 
 @pytest.mark.parametrize("lkv,lcv,seed", [("sdp", "sdp", 7), ("idm", "gt", 3)])
 def test_networked_run_matches_the_core_step_for_step(tmp_path, lkv, lcv, seed):
     from sim_bridge.core.scenario import ScenarioConfig
     from sim_bridge.evaluation.batch import run_one
 
-    env = _env()
-    rec = Recorder(int(env["ROS_DOMAIN_ID"]))
+    env = ros_env()
+    rec = Listener(int(env["ROS_DOMAIN_ID"]))
     try:
         time.sleep(1.0)  # let the recorder be discovered before the run starts
-        r = _run(["--lkv", lkv, "--lcv", lcv, "--seed", str(seed), "--out", str(tmp_path / "run"),
+        r = run_script(["--lkv", lkv, "--lcv", lcv, "--seed", str(seed), "--out", str(tmp_path / "run"),
                   "--start-delay", "6"], env)
         time.sleep(0.5)
     finally:
@@ -118,11 +54,11 @@ def test_networked_run_matches_the_core_step_for_step(tmp_path, lkv, lcv, seed):
         got = np.array([rec.odom[role][k] for k in range(n)])
         want = np.stack([tr[role][f] for f in ("x", "y", "vx", "vy")], axis=1)
         assert np.max(np.abs(got - want)) < 1e-9
-    assert not _node_processes()
+    assert not node_processes()
 
 
 def test_killed_vehicle_ends_the_run_naming_it(tmp_path):
-    env = _env()
+    env = ros_env()
     out = tmp_path / "run"
     p = subprocess.Popen(["bash", str(SCRIPT), "--seed", "1", "--duration", "600", "--realtime", "0.2", "--out", str(out)], env=env,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -131,7 +67,7 @@ def test_killed_vehicle_ends_the_run_naming_it(tmp_path):
     while pid is None and time.monotonic() < deadline:  # wait until the run is under way, then kill the LKV
         time.sleep(0.5)
         if (out / "logs" / "lkv-vehicle_dynamics.log").exists():
-            for line in _node_processes():
+            for line in node_processes():
                 if "vehicle_dynamics" in line and "__ns:=/lkv" in line:
                     pid = int(line.split()[0])
     assert pid is not None
@@ -143,20 +79,20 @@ def test_killed_vehicle_ends_the_run_naming_it(tmp_path):
     assert time.monotonic() - killed_at < 15  # the clock's answer timeout is 3 s
     summary = json.loads((out / "summary.json").read_text())
     assert summary["end_reason"] == "fault" and "/lkv/vehicle_dynamics" in summary["fault"]
-    assert not _node_processes()
+    assert not node_processes()
 
 
 def test_mismatched_policy_stops_the_run_at_start(tmp_path):
     from policy_tools.defaults import default_policy
 
     lcv_policy = str(default_policy("lcv", progress=False))
-    r = _run(["--lkv-policy", lcv_policy, "--seed", "0", "--out", str(tmp_path / "run")], _env(), timeout=60)
+    r = run_script(["--lkv-policy", lcv_policy, "--seed", "0", "--out", str(tmp_path / "run")], ros_env(), timeout=60)
     assert r.returncode == 2
     assert "lkv-sdp_driver could not start" in r.stderr and "is an LCV policy" in r.stderr
-    assert not _node_processes()
-    r = _run(["--lcv", "gt", "--lkv", "idm", "--decision-dt", "0.07", "--out", str(tmp_path / "r2")], _env(), timeout=60)
+    assert not node_processes()
+    r = run_script(["--lcv", "gt", "--lkv", "idm", "--decision-dt", "0.07", "--out", str(tmp_path / "r2")], ros_env(), timeout=60)
     assert r.returncode == 2 and "decision_dt" in r.stderr
-    assert not _node_processes()
+    assert not node_processes()
 
 
 def test_colcon_build(tmp_path):
@@ -165,7 +101,7 @@ def test_colcon_build(tmp_path):
         pytest.skip("colcon is not installed (pip install colcon-core colcon-python-setup-py colcon-ros)")
     ws = tmp_path / "ws"
     shutil.copytree(REPO / "ros2_ws" / "src", ws / "src")
-    r = subprocess.run([colcon, "build"], cwd=ws, capture_output=True, text=True, timeout=300, env=_env())
+    r = subprocess.run([colcon, "build"], cwd=ws, capture_output=True, text=True, timeout=300, env=ros_env())
     assert r.returncode == 0, r.stdout + r.stderr
     lib = ws / "install" / "lane_change_sim" / "lib" / "lane_change_sim"
     for exe in ("sim_clock", "vehicle_dynamics", "sdp_driver", "idm_driver", "gt_driver", "scenario_supervisor"):
@@ -207,7 +143,7 @@ def test_two_hosts_over_a_veth(tmp_path, two_hosts):
     from sim_bridge.evaluation.batch import run_one
 
     host_a, host_b = two_hosts
-    env = _env()
+    env = ros_env()
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"  # inside the namespaces: only lo and the veth exist
     def start(ns: str, groups: str, out: Path) -> subprocess.Popen:
         return subprocess.Popen(["ip", "netns", "exec", ns, "bash", str(SCRIPT), "--network", "--only", groups,
@@ -225,4 +161,4 @@ def test_two_hosts_over_a_veth(tmp_path, two_hosts):
     for role in ("lkv", "lcv"):
         for f in ("x", "y", "vx", "vy"):
             assert summary["final"][role][f] == pytest.approx(direct["final"][role][f], abs=1e-9)
-    assert not _node_processes()
+    assert not node_processes()

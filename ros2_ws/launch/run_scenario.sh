@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
-# Start one lane-change scenario of the networked simulator, every node its own process, wait for the
-# run to end, stop every process started here, and exit with the run's status:
+# Start one lane-change scenario of the networked simulator, every node its own process, record it, wait
+# for the run to end, stop every process started here, and exit with the run's status:
 #   0 lane change completed, 10 collision, 11 time limit, 20 a participant stopped answering,
 #   2 a node could not start (bad parameter, missing or mismatched policy file), 64 bad usage.
 #
 #   ros2_ws/launch/run_scenario.sh --lkv sdp|idm --lcv sdp|gt --seed 7 --out bags/run7
 #
+# DIR (--out) becomes a rosbag2 bag folder (metadata.yaml and DIR_0.mcap, written by mcap_recorder)
+# holding also the run's summary.json, its Rerun recording run.rrd, clock_stats.json and logs/.
 # Nodes run as `ros2 run lane_change_sim <exe>` on a full ROS 2 install (after colcon build and
 # sourcing), else as the same executables from the project's pip install (PATH or ./.venv/bin).
 # Discovery stays on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) unless --network is given;
@@ -22,7 +24,11 @@ options:
   --lcv-policy P           SDP policy for the LCV
   --seed N                 initial conditions and sensing noise (default 0)
   --condition C            nominal (default) or harsh
-  --out DIR                run folder: summary.json and logs/ (default bags/run-SEED)
+  --out DIR                the run's bag folder, which must not exist yet (default bags/LKV-LCV-SEED-TIME)
+  --no-record              do not record (no bag, no run.rrd)
+  --no-rrd                 record, but do not convert the bag to run.rrd
+  --rerun SINK             also show the run live in Rerun: spawn (native viewer), serve (web viewer on
+                           http://127.0.0.1:9090), connect (to a running viewer) or save (DIR/live.rrd)
   --duration S             time limit, s (default 20)
   --dt S                   simulation step, s (default 0.05)
   --decision-dt S          decision period, s (default 0.1)
@@ -37,6 +43,7 @@ EOF
 
 LKV=sdp; LCV=sdp; LKV_POLICY=""; LCV_POLICY=""; SEED=0; CONDITION=nominal; OUT=""; DURATION=20.0
 DT=0.05; DECISION_DT=0.1; MODEL=point_mass; MODE=lockstep; SPEED=1.0; ONLY=all; START_DELAY=2.0
+RECORD=1; RRD=1; RERUN=""; ARGS="$*"
 while [ $# -gt 0 ]; do
   case "$1" in
     --lkv) LKV="$2"; shift 2 ;;
@@ -54,6 +61,9 @@ while [ $# -gt 0 ]; do
     --network) export ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET; shift ;;
     --only) ONLY="$2"; shift 2 ;;
     --start-delay) START_DELAY="$2"; shift 2 ;;
+    --no-record) RECORD=0; shift ;;
+    --no-rrd) RRD=0; shift ;;
+    --rerun) RERUN="$2"; shift 2 ;;
     -h|--help) usage; exit 0 ;;
     *) echo "run_scenario.sh: unknown option $1 (see --help)" >&2; exit 64 ;;
   esac
@@ -62,7 +72,11 @@ case "$LKV" in sdp|idm) ;; human) echo "run_scenario.sh: --lkv human needs the t
   *) echo "run_scenario.sh: --lkv must be sdp or idm, got '$LKV'" >&2; exit 64 ;; esac
 case "$LCV" in sdp|gt) ;; human) echo "run_scenario.sh: --lcv human needs the teleop nodes (not built yet)" >&2; exit 64 ;;
   *) echo "run_scenario.sh: --lcv must be sdp or gt, got '$LCV'" >&2; exit 64 ;; esac
-[ -n "$OUT" ] || OUT="bags/run-$SEED"
+[ -n "$OUT" ] || OUT="bags/$LKV-$LCV-$SEED-$(date +%Y%m%d-%H%M%S)"
+case "$RERUN" in ""|spawn|serve|connect|save) ;; *) echo "run_scenario.sh: --rerun must be spawn, serve, connect or save" >&2; exit 64 ;; esac
+if [ -e "$OUT/metadata.yaml" ] || ls "$OUT"/*.mcap >/dev/null 2>&1; then
+  echo "run_scenario.sh: $OUT already holds a bag; remove it or give another --out" >&2; exit 64
+fi
 mkdir -p "$OUT/logs"
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 export ROS_LOG_DIR="${ROS_LOG_DIR:-$OUT/logs/ros}"
@@ -111,12 +125,22 @@ driver_args() {  # role kind policy
   printf '%s\n' "${a[@]}"
 }
 want() { [ "$ONLY" = all ] || [[ ",$ONLY," == *",$1,"* ]]; }
+RUN_TOPICS=/clock,/run/status,/run/initial_conditions,/lkv/odom,/lcv/odom,/lkv/accel,/lcv/accel,/lkv/cmd,/lcv/cmd
+AWAIT=false
+if want core && [ $RECORD = 1 ]; then
+  start mcap_recorder mcap_recorder -p "out:=$OUT" -p "required_topics:=$RUN_TOPICS" \
+    -p "run_args:='${ARGS//\'/}'"
+  AWAIT=true
+fi
+if want core && [ -n "$RERUN" ]; then
+  start rerun_bridge rerun_bridge -p "sink:=$RERUN" -p "out:=$OUT/live.rrd"
+fi
 if want core; then
   start scenario_supervisor scenario_supervisor "${COMMON[@]}" -p "seed:=$SEED" -p "condition:=$CONDITION" \
     -p "t_max:=$DURATION" -p "decision_dt:=$DECISION_DT" -p "vehicle_model:=$MODEL" -p "out:=$OUT" \
     -p "lkv_model:=$LKV${LKV_POLICY:+:$LKV_POLICY}" -p "lcv_model:=$LCV${LCV_POLICY:+:$LCV_POLICY}"
   start sim_clock sim_clock "${COMMON[@]}" -p "mode:=$MODE" -p "speed:=$SPEED" -p "t_max:=$DURATION" \
-    -p "hold_start_s:=$START_DELAY" -p "stats_file:=$OUT/clock_stats.json"
+    -p "hold_start_s:=$START_DELAY" -p "stats_file:=$OUT/clock_stats.json" -p "await_recorder:=$AWAIT"
 fi
 for role in lkv lcv; do
   want "$role" || continue
@@ -136,6 +160,11 @@ while [ -z "$status" ]; do
     kill -0 "$pid" 2>/dev/null && continue
     wait "$pid"; rc=$?
     PIDS[$i]=0
+    if [ "$name" = mcap_recorder ] || [ "$name" = rerun_bridge ]; then  # the run goes on without them
+      [ $rc = 0 ] || echo "run_scenario.sh: $name stopped early (exit $rc; see $OUT/logs/$name.log)" >&2
+      [ "$name" = mcap_recorder ] && rec_died=$rc
+      continue
+    fi
     if [ $rc = 1 ] || [ $rc = 2 ]; then  # a start-up error (2) or a crash (1): report it and stop the others
       echo "run_scenario.sh: $name $([ $rc = 2 ] && echo "could not start" || echo "crashed"):" >&2
       grep -hiE "error|exception" "$OUT/logs/$name.log" | tail -n 3 >&2
@@ -152,8 +181,26 @@ while [ -z "$status" ]; do
     [ $running = 0 ] && status=0
   fi
 done
+# the recorder closes the bag by itself at the end of the run; give it a moment, then check it did
+rec_rc=""
+for i in "${!PIDS[@]}"; do
+  [ "${NAMES[$i]}" = mcap_recorder ] || continue
+  pid=${PIDS[$i]}
+  if [ "$pid" = 0 ]; then rec_rc=${rec_died:-died}; continue; fi
+  for _ in $(seq 1 50); do kill -0 "$pid" 2>/dev/null || break; sleep 0.1; done
+  kill -0 "$pid" 2>/dev/null && { kill -TERM "$pid"; for _ in $(seq 1 50); do kill -0 "$pid" 2>/dev/null || break; sleep 0.1; done; }
+  wait "$pid"; rec_rc=$?; PIDS[$i]=0
+done
 PIDS=($(for p in "${PIDS[@]}"; do [ "$p" != 0 ] && echo "$p"; done))
 stop_all
+if [ -n "$rec_rc" ]; then
+  if [ "$rec_rc" != 0 ]; then  # killed or crashed: complete the bag from what it flushed
+    echo "run_scenario.sh: the recorder did not close the bag ($rec_rc); reindexing $OUT" >&2
+    $(exe bag_tools) reindex "$OUT" >&2
+  fi
+  if [ $RRD = 1 ]; then $(exe bag_tools) to-rrd "$OUT" -o "$OUT/run.rrd" >"$OUT/logs/to-rrd.log" 2>&1 ||
+    echo "run_scenario.sh: could not write $OUT/run.rrd (see $OUT/logs/to-rrd.log)" >&2; fi
+fi
 if [ -f "$OUT/summary.json" ]; then
   echo "run_scenario.sh: $(python3 -c "import json,sys; s=json.load(open(sys.argv[1])); print(f\"{s['end_reason']} after {s.get('duration', 0):.2f} s (seed {s['seed']})\")" "$OUT/summary.json"); wrote $OUT/summary.json"
 fi

@@ -15,6 +15,10 @@ EXECUTABLES = {
     "idm_driver": "drivers:idm_main",
     "gt_driver": "drivers:gt_main",
     "scenario_supervisor": "scenario_supervisor",
+    "mcap_recorder": "mcap_recorder",
+    "bag_player": "bag_player",
+    "rerun_bridge": "rerun_bridge",
+    "bag_tools": "sim_bridge.recording.cli:main",  # ROS-free, from the root project
 }
 
 setup(
@@ -33,6 +37,7 @@ setup(
     description="Networked two-vehicle lane-change simulator over DDS",
     license="BSD-3-Clause",
     entry_points={"console_scripts": [
-        f"{name} = {PACKAGE}.{target if ':' in target else target + ':main'}" for name, target in EXECUTABLES.items()
+        f"{name} = {target if '.' in target else PACKAGE + '.' + (target if ':' in target else target + ':main')}"
+        for name, target in EXECUTABLES.items()
     ]},
 )

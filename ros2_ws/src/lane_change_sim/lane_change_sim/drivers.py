@@ -47,8 +47,11 @@ class DriverNode(Node):
             raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'decision_dt' ({self.decision_dt}) "
                                f"is not a multiple of 'dt' ({self.dt})")
         self.dt_ns = dt_to_ns(self.dt)
+        self.info: dict = {"kind": self.kind, "role": self.role, "decision_dt": self.decision_dt, "dt": self.dt}
         self.driver = self.make_driver()
         self.driver.reset()
+        # what drives this vehicle, latched: the recorder stores it in the bag's metadata
+        self.create_publisher(String, "driver_info", LATCHED).publish(String(data=json.dumps(self.info, sort_keys=True)))
         self.other = "lcv" if self.role == "lkv" else "lkv"
         self.initial = None
         self.sensor = None
@@ -106,7 +109,7 @@ class SdpDriverNode(DriverNode):
     def make_driver(self):
         from policy_tools import load_policy
         from policy_tools.defaults import default_policy
-        from policy_tools.npzfile import ModelFileError
+        from policy_tools.npzfile import ModelFileError, sha256_of
 
         spec = declare(self, "policy", "", "policy file (.npz), or a default character: '' (neutral), "
                                            "'aggressive', 'conservative'")
@@ -119,6 +122,8 @@ class SdpDriverNode(DriverNode):
         if policy.role != self.role:
             raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'policy': {path} is an "
                                f"{policy.role.upper()} policy, but this driver drives the {self.role.upper()}")
+        self.info.update(policy=str(path), policy_sha256=sha256_of(path), tpm_sha256=policy.meta.get("tpm_sha256", ""),
+                         lookup=lookup, character=spec if not spec.endswith(".npz") else "")
         return SdpDriver(policy, self.role)
 
 
@@ -132,6 +137,7 @@ class IdmDriverNode(DriverNode):
         vals = {f: declare(self, f, float(getattr(p, f)), f"IDM {f} (Treiber et al. 2000 unless set)", lo, hi)
                 for f, lo, hi in (("a_max", 0.1, 10.0), ("b", 0.1, 10.0), ("T", 0.1, 5.0), ("s0", 0.0, 20.0),
                                   ("delta", 1.0, 10.0), ("a_min", -10.0, 0.0))}
+        self.info.update(vals)
         return IdmDriver(replace(p, **vals))
 
 
@@ -146,6 +152,7 @@ class GtDriverNode(DriverNode):
                 for f, lo, hi in (("q", 0.0, 1.0), ("t_c", 0.5, 10.0), ("sigma_h", 0.1, 5.0), ("sigma_space", 0.1, 5.0),
                                   ("w", 0.0, 10.0), ("h_go", 0.0, 5.0), ("k_yaw", 0.0, 10.0), ("kp", 0.0, 10.0),
                                   ("ki", 0.0, 10.0))}
+        self.info.update(vals)
         return GtDriver(replace(p, **vals))
 
 

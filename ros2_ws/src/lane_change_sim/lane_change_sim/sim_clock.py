@@ -23,10 +23,12 @@ from rclpy.clock import Clock as RclClock
 from rclpy.clock import ClockType
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
+from std_msgs.msg import String
 
 from .common import (
     END_STATES,
     EXIT_CODES,
+    LATCHED,
     RELIABLE,
     ROLES,
     declare,
@@ -54,6 +56,8 @@ class SimClock(Node):
         self.hold_start = declare(self, "hold_start_s", 2.0, "wall time step 0 is held so that observers "
                                   "(recorders, viewers, tests) are discovered before the run moves", 0.0, 60.0)
         self.t_max = declare(self, "t_max", 20.0, "simulated time limit, s (a safety net: the supervisor ends runs)", 0.1, 3600.0)
+        self.await_recorder = declare(self, "await_recorder", False, "hold step 0 until the recorder reports "
+                                      "/recorder/ready (every run topic subscribed)")
         self.stats_file = declare(self, "stats_file", "", "write steps, wall time and steps/s here at the end ('' = no)")
         self.dt_ns = dt_to_ns(self.dt)
         humans = {h.strip() for h in human.split(",") if h.strip()}
@@ -69,12 +73,21 @@ class SimClock(Node):
             self.create_subscription(Odometry, f"/{r}/odom", lambda m, t=f"{r}/odom": self._answer(t, m.header.stamp), RELIABLE)
             self.create_subscription(AccelStamped, f"/{r}/cmd", lambda m, t=f"{r}/cmd": self._answer(t, m.header.stamp), RELIABLE)
         self.create_subscription(DiagnosticArray, "/run/status", self._on_status, RELIABLE)
+        self.recorder_ready = not self.await_recorder
+        self.create_subscription(String, "/recorder/ready", self._on_recorder_ready, LATCHED)
         # a wall-clock timer: this node owns simulation time, so it must not wait on it
         self.create_timer(0.05, self._watchdog, clock=RclClock(clock_type=ClockType.STEADY_TIME))
         self._publish()
 
     def _publish(self) -> None:
         self.pub.publish(Clock(clock=stamp(self.k, self.dt_ns)))
+
+    def _on_recorder_ready(self, _: String) -> None:
+        if not self.recorder_ready:
+            self.recorder_ready = True
+            # hold step 0 at least 0.5 s more: the recorder then sees step 0 repeated by every participant
+            self.started = min(self.started, time.monotonic() - self.hold_start + 0.5)
+            self._publish()
 
     def _answer(self, topic: str, t) -> None:
         if topic in self.seen:
@@ -94,7 +107,7 @@ class SimClock(Node):
             return
         if self.mode == "realtime" and time.monotonic() - self.last_tick < self.dt / self.speed:
             return
-        if self.k == 0 and time.monotonic() - self.started < self.hold_start:
+        if self.k == 0 and (not self.recorder_ready or time.monotonic() - self.started < self.hold_start):
             return
         if (self.k + 1) * self.dt > self.t_max + 1e-9:
             return
@@ -120,7 +133,8 @@ class SimClock(Node):
         limit = self.startup_timeout if self.k == 0 else self.answer_timeout
         if waited > limit:
             missing = [t for t, s in self.seen.items() if s < self.k]
-            names = ", ".join(f"{OWNERS[t]} ({'/' + t})" for t in missing)
+            names = ", ".join([f"{OWNERS[t]} ({'/' + t})" for t in missing]
+                              + ([] if self.recorder_ready else ["/mcap_recorder (/recorder/ready)"]))
             msg = f"{names} stopped answering at t = {self.k * self.dt:.2f} s (no reply for {waited:.1f} s)"
             self.get_logger().error(msg)
             self.status_pub.publish(status_msg("sim_clock", "fault", msg, self.k, self.dt_ns,

@@ -1,0 +1,156 @@
+"""mcap_recorder: records every topic of a run into a rosbag2-compatible MCAP bag folder.
+
+Topics are discovered as they appear (``include`` / ``exclude`` regular expressions), each subscribed
+with a QoS compatible with its publishers (reliable and transient-local where every publisher offers
+it), messages stored as received (CDR, not deserialised).  Log time is simulation time: the message's
+header stamp (or ``/clock``'s time) where it has one, else the node's ``use_sim_time`` clock.
+The run's initial conditions, every driver's ``driver_info`` (policy file and its sha256, the TPM's
+sha256, parameters) and the scenario's arguments go in as MCAP metadata records when they arrive.
+
+The bag is flushed every ``flush_period_s`` of simulation time (and every 2 s of wall time), so a
+killed recorder leaves a bag readable up to the last flush (``bag_tools reindex`` completes it).
+SIGINT / SIGTERM and the end of the run close it cleanly.  Once subscribed to every topic named in
+``required_topics`` it publishes ``/recorder/ready`` (latched), which the clock can wait for.
+"""
+from __future__ import annotations
+
+import importlib
+import json
+import re
+import socket
+import time
+
+from rclpy.clock import Clock as RclClock
+from rclpy.clock import ClockType
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
+
+from sim_bridge.recording.bag_writer import BagWriter, header_stamp_ns, qos_profile
+
+from .common import LATCHED, StartupError, declare, run, stop_on_run_end
+
+#: topics whose JSON payload also goes into the bag's metadata records, by record name
+METADATA_TOPICS = {"/run/initial_conditions": "run", "/lkv/driver_info": "lkv_driver", "/lcv/driver_info": "lcv_driver"}
+
+
+def message_class(msgtype: str):
+    pkg, _, name = msgtype.split("/")
+    return getattr(importlib.import_module(f"{pkg}.msg"), name)
+
+
+class McapRecorder(Node):
+    def __init__(self) -> None:
+        super().__init__("mcap_recorder")
+        out = declare(self, "out", "", "bag folder to create (metadata.yaml and the .mcap file)")
+        include = declare(self, "include", ".*", "record topics matching this regular expression")
+        exclude = declare(self, "exclude", r"^/(rosout|parameter_events)$", "but not those matching this one")
+        self.flush_period = declare(self, "flush_period_s", 1.0, "flush the bag every this many simulated s", 0.05, 600.0)
+        chunk = declare(self, "chunk_size", 262144, "MCAP chunk size, bytes", 1024, 64 * 1024 * 1024)
+        compression = declare(self, "compression", "zstd", "chunk compression", choices=("zstd", "lz4", "none"))
+        period = declare(self, "discovery_period_s", 0.1, "how often to look for new topics, wall s", 0.01, 10.0)
+        required = declare(self, "required_topics", "", "comma-separated topics to be subscribed before "
+                           "/recorder/ready is published")
+        run_args = declare(self, "run_args", "", "the scenario's arguments, stored as metadata 'scenario'")
+        if not out:
+            raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'out' is empty: give the bag folder")
+        try:
+            self.include, self.exclude = re.compile(include), re.compile(exclude)
+        except re.error as exc:
+            raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'include'/'exclude': {exc}") from None
+        try:
+            self.bag = BagWriter(out, chunk_size=chunk, compression=compression)
+        except (FileExistsError, OSError) as exc:
+            raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'out': {exc}") from None
+        self.bag.add_metadata("recorder", {"host": socket.gethostname(), "started_unix_s": f"{time.time():.3f}",
+                                           "include": include, "exclude": exclude})
+        if run_args:
+            self.bag.add_metadata("scenario", {"args": run_args})
+        self.required = {t.strip() for t in required.split(",") if t.strip()}
+        self.subs: dict[str, object] = {}
+        self.ready_pub = self.create_publisher(String, "/recorder/ready", LATCHED)
+        self.ready = False
+        self.exit_code = None
+        self.last_flush_ns = 0
+        self.dirty = False
+        self.received = 0
+        steady = RclClock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(period, self._discover, clock=steady)
+        self.create_timer(2.0, self._wall_flush, clock=steady)
+        stop_on_run_end(self)
+        self._discover()
+
+    def _qos(self, topic: str) -> tuple[QoSProfile, list[dict]]:
+        infos = self.get_publishers_info_by_topic(topic)
+        offered = [i.qos_profile for i in infos]
+        reliable = bool(offered) and all(q.reliability == ReliabilityPolicy.RELIABLE for q in offered)
+        latched = bool(offered) and all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in offered)
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+        described = [qos_profile(q.reliability == ReliabilityPolicy.RELIABLE, q.durability == DurabilityPolicy.TRANSIENT_LOCAL,
+                                 q.depth) for q in offered]
+        return qos, described
+
+    def _discover(self) -> None:
+        for topic, types in self.get_topic_names_and_types():
+            if topic in self.subs or not self.include.search(topic) or self.exclude.search(topic):
+                continue
+            if topic == "/recorder/ready" or not self.get_publishers_info_by_topic(topic):
+                continue
+            msgtype = types[0]
+            try:
+                cls = message_class(msgtype)
+                qos, described = self._qos(topic)
+                self.bag.add_topic(topic, msgtype, described)
+            except (ImportError, AttributeError, KeyError) as exc:
+                self.get_logger().warning(f"not recording {topic}: {exc}")
+                self.subs[topic] = None
+                continue
+            self.subs[topic] = self.create_subscription(cls, topic, lambda data, t=topic, m=msgtype: self._on(t, m, data),
+                                                        qos, raw=True)
+            self.get_logger().info(f"recording {topic} ({msgtype})")
+        if not self.ready and self.required <= {t for t, s in self.subs.items() if s is not None and s.get_publisher_count()}:
+            self.ready = True
+            self.ready_pub.publish(String(data=json.dumps(sorted(t for t, s in self.subs.items() if s is not None))))
+
+    def _on(self, topic: str, msgtype: str, data: bytes) -> None:
+        if self.bag.closed:
+            return
+        now = self.get_clock().now().nanoseconds
+        t = header_stamp_ns(msgtype, data)
+        self.bag.write(topic, t if t is not None else now, data)
+        self.received += 1
+        self.dirty = True
+        if topic in METADATA_TOPICS:
+            try:
+                from policy_tools.data.bag import BagMessage, decode
+
+                info = json.loads(decode(BagMessage(topic, msgtype, 0, data)).data)
+                self.bag.add_metadata(METADATA_TOPICS[topic], {k: v for k, v in info.items()})
+            except (ValueError, AttributeError) as exc:
+                self.get_logger().warning(f"{topic}: not JSON, not stored as metadata ({exc})")
+        if now - self.last_flush_ns >= self.flush_period * 1e9:
+            self.last_flush_ns = now
+            self._flush()
+
+    def _flush(self) -> None:
+        self.bag.flush()
+        self.dirty = False
+
+    def _wall_flush(self) -> None:
+        if self.dirty and not self.bag.closed:
+            self._flush()
+
+    def destroy_node(self) -> None:
+        self.bag.close()
+        self.get_logger().info(f"closed {self.bag.folder}: {self.received} messages")
+        super().destroy_node()
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run(McapRecorder, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,67 @@
+"""rerun_bridge: shows a run live in Rerun, with the same layout as ``bag_tools to-rrd``.
+
+``sink``: ``spawn`` starts the native viewer, ``serve`` serves the web viewer on ``web_port`` (and the
+gRPC stream it reads on ``grpc_port``), ``connect`` streams to a running viewer at ``url``, ``save``
+writes ``out`` (an ``.rrd`` file).  Subscribes to both vehicles' ``odom``, ``accel`` and ``cmd``, the
+run status and the initial conditions; stamps are simulation time (the ``sim_time`` timeline).
+"""
+from __future__ import annotations
+
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import AccelStamped
+from nav_msgs.msg import Odometry
+from rclpy.node import Node
+from std_msgs.msg import String
+
+from sim_bridge.recording.rerun_view import TOPICS, RunView, blueprint
+
+from .common import LATCHED, RELIABLE, StartupError, declare, run, stop_on_run_end
+
+CLASSES = {"nav_msgs/msg/Odometry": Odometry, "geometry_msgs/msg/AccelStamped": AccelStamped,
+           "diagnostic_msgs/msg/DiagnosticArray": DiagnosticArray, "std_msgs/msg/String": String}
+
+
+class RerunBridge(Node):
+    def __init__(self) -> None:
+        super().__init__("rerun_bridge")
+        import rerun as rr
+
+        sink = declare(self, "sink", "save", "where the recording goes", choices=("spawn", "serve", "connect", "save"))
+        out = declare(self, "out", "live.rrd", "sink 'save': the .rrd file to write")
+        url = declare(self, "url", "rerun+http://127.0.0.1:9876/proxy", "sink 'connect': the viewer's gRPC address")
+        web_port = declare(self, "web_port", 9090, "sink 'serve': web viewer port", 1024, 65535)
+        grpc_port = declare(self, "grpc_port", 9876, "sink 'serve': gRPC port", 1024, 65535)
+        recording_id = declare(self, "recording_id", "", "Rerun recording id ('' = a new one)")
+        self.rec = rr.RecordingStream("lane_change_sim", recording_id=recording_id or None)
+        bp = blueprint()
+        try:
+            if sink == "save":
+                self.rec.save(out, default_blueprint=bp)
+            elif sink == "spawn":
+                self.rec.spawn(default_blueprint=bp)
+            elif sink == "connect":
+                self.rec.connect_grpc(url, default_blueprint=bp)
+            else:
+                server = self.rec.serve_grpc(grpc_port=grpc_port, default_blueprint=bp)
+                rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=server)
+                self.get_logger().info(f"Rerun web viewer on http://127.0.0.1:{web_port} (stream {server})")
+        except Exception as exc:  # the viewer binary missing, a port in use, a path not writable
+            raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'sink' ({sink}): {exc}") from None
+        self.view = RunView(self.rec)
+        self.exit_code = None
+        for topic, msgtype in TOPICS.items():
+            qos = LATCHED if topic == "/run/initial_conditions" else RELIABLE
+            self.create_subscription(CLASSES[msgtype], topic, lambda m, t=topic: self.view.on_message(t, m), qos)
+        stop_on_run_end(self)
+
+    def destroy_node(self) -> None:
+        self.rec.flush()
+        super().destroy_node()
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run(RerunBridge, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""Recording runs: rosbag2 MCAP bags, their repair, and Rerun recordings of runs."""

@@ -1,0 +1,78 @@
+"""bag_tools: look into, repair and convert the simulator's bags (no ROS install needed).
+
+  bag_tools info BAG               topics, types, message counts, duration, metadata records
+  bag_tools reindex BAG            complete a bag whose recorder was killed (like `ros2 bag reindex`)
+  bag_tools to-rrd BAG [-o FILE]   the run as a Rerun recording (default BAG/run.rrd)
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections import Counter
+from pathlib import Path
+
+from policy_tools.data.bag import BagContents, read_bag
+from policy_tools.data.tracks import DataError
+
+
+def _info(a: argparse.Namespace) -> int:
+    contents = BagContents()
+    msgs = list(read_bag(a.bag, None, contents))
+    counts = Counter(m.topic for m in msgs)
+    span = (msgs[-1].log_time - msgs[0].log_time) * 1e-9 if msgs else 0.0
+    print(f"bag: {a.bag}\nfiles: {', '.join(f.name for f in contents.files)}\nmessages: {len(msgs)} over {span:.2f} s of "
+          f"simulation time")
+    for topic, msgtype in sorted(contents.topics.items()):
+        print(f"  {topic:28s} {msgtype:40s} {counts[topic]:7d}")
+    for name, values in sorted(contents.metadata.items()):
+        if name != "rosbag2":
+            print(f"metadata {name}: " + ", ".join(f"{k}={v}" for k, v in sorted(values.items())))
+    for f, n in contents.truncated.items():
+        print(f"warning: {f} ends early (not closed by its recorder); {n} messages read; `bag_tools reindex` completes it")
+    return 0
+
+
+def _reindex(a: argparse.Namespace) -> int:
+    from .bag_writer import reindex
+
+    contents = reindex(a.bag)
+    print(f"reindexed {a.bag}: {sum(1 for _ in read_bag(a.bag))} messages; original kept as "
+          f"{contents.files[0].name}.unindexed")
+    return 0
+
+
+def _to_rrd(a: argparse.Namespace) -> int:
+    from .rerun_view import bag_to_rrd
+
+    out = a.out or str(Path(a.bag) / "run.rrd")
+    n = bag_to_rrd(a.bag, out)
+    print(f"wrote {out} from {n} messages; open it with `rerun {out}` (or `rerun --serve-web {out}` for the web viewer)")
+    return 0
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="bag_tools", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    for name, fn, text in (("info", _info, "what a bag holds"), ("reindex", _reindex, "complete a killed bag"),
+                           ("to-rrd", _to_rrd, "convert to a Rerun recording")):
+        s = sub.add_parser(name, help=text)
+        s.add_argument("bag", help="bag folder (metadata.yaml + .mcap) or .mcap file")
+        if name == "to-rrd":
+            s.add_argument("-o", "--out", help="output .rrd (default BAG/run.rrd)")
+        s.set_defaults(fn=fn)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
+    a = parser().parse_args(argv)
+    try:
+        return a.fn(a)
+    except (DataError, ValueError, OSError) as exc:
+        print(f"bag_tools {a.cmd}: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,257 @@
+"""Recording, replay and viewing: the recorder's bags read by two independent readers, a recorder killed
+mid-run, replay onto DDS, the Rerun recording read back, and the web viewer in a real browser."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("rclpy", reason="ROS 2 (rclpy) is not installed: pip install -e '.[ros]'")
+from ros_helpers import SCRIPT, Listener, node_processes, ros_env, run_script  # noqa: E402
+
+DT_NS = 50_000_000
+STEP_TOPICS = ("/clock", "/lkv/odom", "/lcv/odom", "/lkv/accel", "/lcv/accel", "/lkv/cmd", "/lcv/cmd")
+TYPES = {"/clock": "rosgraph_msgs/msg/Clock", "/lkv/odom": "nav_msgs/msg/Odometry", "/lcv/odom": "nav_msgs/msg/Odometry",
+         "/lkv/accel": "geometry_msgs/msg/AccelStamped", "/lkv/cmd": "geometry_msgs/msg/AccelStamped",
+         "/run/status": "diagnostic_msgs/msg/DiagnosticArray", "/run/markers": "visualization_msgs/msg/MarkerArray",
+         "/run/initial_conditions": "std_msgs/msg/String", "/lkv/driver_info": "std_msgs/msg/String"}
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory) -> Path:
+    """One recorded SDP/SDP run (seed 1: the LCV merges ahead of the LKV)."""
+    bag = tmp_path_factory.mktemp("rec") / "sdp-sdp-1"
+    r = run_script(["--seed", "1", "--out", str(bag)], ros_env())
+    assert r.returncode == 0, r.stderr
+    return bag
+
+
+def _rosbags_read(bag: Path):
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as reader:
+        conns = {c.topic: c for c in reader.connections}
+        msgs = [(c.topic, t, reader.deserialize(d, c.msgtype)) for c, t, d in reader.messages()]
+    return conns, msgs
+
+
+def test_two_independent_readers_agree_with_the_run(recorded):
+    summary = json.loads((recorded / "summary.json").read_text())
+    meta = yaml.safe_load((recorded / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["version"] == 9 and meta["storage_identifier"] == "mcap"
+    conns, msgs = _rosbags_read(recorded)
+    for topic, msgtype in TYPES.items():
+        assert conns[topic].msgtype == msgtype, topic
+    assert "/rosout" not in conns and "/parameter_events" not in conns
+    counts = {t: Counter(round(ts / DT_NS) for tp, ts, _ in msgs if tp == t) for t in STEP_TOPICS}
+    n = summary["steps"]
+    for t in STEP_TOPICS:  # one message per step (step 0 may be repeated while the clock held it)
+        assert set(counts[t]) >= set(range(n - 1)), t
+        assert all(c == 1 for k, c in counts[t].items() if k > 0), t
+    assert counts["/clock"][n - 1] == 1 and max(counts["/lkv/odom"]) == n - 1
+    # log time is simulation time: each odometry is logged at its own stamp
+    for tp, ts, m in msgs:
+        if tp.endswith("/odom"):
+            assert ts == m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+    # values against the run's own summary
+    from sim_bridge.core import metrics
+
+    odom = {r: {} for r in ("lkv", "lcv")}
+    for tp, ts, m in msgs:
+        if tp.endswith("/odom"):
+            odom[tp.split("/")[1]][round(ts / DT_NS)] = m
+    pose = {r: np.array([[o.pose.pose.position.x, o.pose.pose.position.y, 2 * np.arctan2(o.pose.pose.orientation.z,
+                         o.pose.pose.orientation.w), o.twist.twist.linear.x] for _, o in sorted(odom[r].items())])
+            for r in odom}
+    for r in ("lkv", "lcv"):
+        assert pose[r][-1, 0] == pytest.approx(summary["final"][r]["x"], abs=1e-12)
+        assert pose[r][-1, 1] == pytest.approx(summary["final"][r]["y"], abs=1e-12)
+        vx = pose[r][:, 3] * np.cos(pose[r][:, 2])  # body-frame twist -> road frame (vy is ~0 here)
+        assert np.mean(vx) == pytest.approx(summary["metrics"][f"{r}_mean_speed"], abs=0.05)
+    A, B = pose["lkv"], pose["lcv"]
+    assert metrics.min_distance(A[:, 0], A[:, 1], A[:, 2], B[:, 0], B[:, 1], B[:, 2]) == pytest.approx(
+        summary["metrics"]["min_distance"], abs=1e-9)
+
+    # the second reader: mcap + mcap-ros2-support, on the file itself
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    mcap_file = recorded / meta["relative_file_paths"][0]
+    with mcap_file.open("rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        header = reader.get_header()
+        summ = reader.get_summary()
+        records = {m.name: m.metadata for m in reader.iter_metadata()}
+        decoded = [(c.topic, m.log_time, d) for s, c, m, d in reader.iter_decoded_messages()]
+    assert header.profile == "ros2"
+    assert {s.encoding for s in summ.schemas.values()} == {"ros2msg"}
+    assert {c.message_encoding for c in summ.channels.values()} == {"cdr"}
+    assert all("offered_qos_profiles" in c.metadata for c in summ.channels.values())
+    assert len(decoded) == len(msgs) == meta["message_count"]
+    x2 = [d.pose.pose.position.x for tp, _, d in decoded if tp == "/lcv/odom"]
+    x1 = [m.pose.pose.position.x for tp, _, m in msgs if tp == "/lcv/odom"]
+    assert x1 == x2
+    # the run's parameters, seed and policy hashes as MCAP metadata
+    from policy_tools.npzfile import sha256_of
+
+    assert json.loads(records["run"]["seed"]) == 1 and records["run"]["condition"] == "nominal"
+    for r in ("lkv", "lcv"):
+        info = records[f"{r}_driver"]
+        assert info["kind"] == "sdp" and info["policy_sha256"] == sha256_of(info["policy"])
+        assert len(info["tpm_sha256"]) == 64
+    assert "--seed 1" in records["scenario"]["args"]
+    assert not node_processes()
+
+
+def test_killed_recorder_leaves_a_readable_bag(tmp_path):
+    from policy_tools.data.bag import BagContents, read_bag
+
+    env = ros_env()
+    bag = tmp_path / "killed"
+    p = subprocess.Popen(["bash", str(SCRIPT), "--seed", "2", "--realtime", "1", "--out", str(bag)], env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    meta = bag / "metadata.yaml"
+    deadline = time.monotonic() + 60
+    flushed = 0
+    while flushed < 40 and time.monotonic() < deadline:  # wait for a few flushes (1 s of simulated time each)
+        time.sleep(0.2)
+        try:
+            flushed = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]["message_count"]
+        except (OSError, TypeError, KeyError, yaml.YAMLError):
+            pass
+    pid = next(int(ln.split()[0]) for ln in node_processes() if "mcap_recorder" in ln)
+    time.sleep(0.7)
+    os.kill(pid, signal.SIGKILL)
+    time.sleep(0.2)
+    snapshot = tmp_path / "snapshot.mcap"
+    shutil.copy(bag / "killed_0.mcap", snapshot)  # the file as the killed recorder left it
+    listed = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]
+    rc = p.wait(timeout=60)
+    assert rc == 0, p.stderr.read()  # the run itself goes on and completes
+    # an independent streaming reader reads the unfinished file up to its last complete chunk
+    from mcap.exceptions import EndOfFile
+    from mcap.stream_reader import StreamReader
+    from mcap.records import Message
+
+    n = 0
+    with snapshot.open("rb") as f:
+        try:
+            for rec in StreamReader(f).records:
+                n += isinstance(rec, Message)
+        except EndOfFile:
+            pass
+    assert n >= listed["message_count"] >= 40  # metadata.yaml describes what had been flushed
+    contents = BagContents()
+    assert len(list(read_bag(snapshot, None, contents))) == n and contents.truncated
+    # the script completed the bag (reindex): rosbags opens it, with data up to the kill and not after
+    assert (bag / "killed_0.mcap.unindexed").is_file()
+    conns, msgs = _rosbags_read(bag)
+    summary = json.loads((bag / "summary.json").read_text())
+    assert n <= len(msgs) < summary["steps"] * len(STEP_TOPICS)
+    assert (bag / "run.rrd").is_file()
+    assert not node_processes()
+
+
+def test_replay_gives_the_recorded_stamps_and_metrics(recorded, tmp_path):
+    env = ros_env()
+    listener = Listener(int(env["ROS_DOMAIN_ID"]))
+    summary = json.loads((recorded / "summary.json").read_text())
+    out = tmp_path / "replay"
+    out.mkdir()
+    exe = Path(sys.executable).parent
+    sup = subprocess.Popen([str(exe / "scenario_supervisor"), "--ros-args", "-p", "use_sim_time:=true", "-p", "seed:=1",
+                            "-p", f"out:={out}", "-p", "lkv_model:=sdp", "-p", "lcv_model:=sdp"], env=env,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        play = subprocess.run([str(exe / "bag_player"), str(recorded), "--rate", "4", "--wait-for-subscribers",
+                               "--topics", "/lkv/odom", "/lcv/odom", "/lkv/accel", "/lcv/accel", "/lkv/cmd", "/lcv/cmd",
+                               "/clock"], env=env, capture_output=True, text=True, timeout=120)
+        assert play.returncode == 0, play.stderr
+        assert sup.wait(timeout=30) == 0, sup.stderr.read()
+        time.sleep(0.3)
+    finally:
+        if sup.poll() is None:
+            sup.kill()
+        listener.close()
+    from policy_tools.data.bag import read_bag
+
+    recorded_stamps = {r: sorted({m.log_time for m in read_bag(recorded, {f"/{r}/odom"})}) for r in ("lkv", "lcv")}
+    for r in ("lkv", "lcv"):
+        assert sorted(set(listener.stamps[r])) == recorded_stamps[r]
+    replayed = json.loads((out / "summary.json").read_text())
+    assert replayed["end_reason"] == summary["end_reason"] and replayed["steps"] == summary["steps"]
+    assert replayed["lane_change_time"] == pytest.approx(summary["lane_change_time"], abs=1e-12)
+    for key, v in summary["metrics"].items():
+        assert replayed["metrics"][key] == pytest.approx(v, abs=1e-12), key
+    # /clock followed the bag's time
+    ticks = np.array(listener.clock)
+    assert ticks.max() == max(m.log_time for m in read_bag(recorded, {"/lkv/odom"}))
+
+
+def test_rrd_verifies_and_holds_the_positions(recorded):
+    rerun = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
+    rrd = recorded / "run.rrd"
+    r = subprocess.run([rerun, "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ, RERUN_ANALYTICS="0"))
+    assert r.returncode == 0, r.stdout + r.stderr
+    from rerun.chunk import RrdReader
+
+    positions: dict[str, list] = {"lkv": [], "lcv": []}
+    for chunk in RrdReader(str(rrd)).stream():
+        role = str(chunk.entity_path).removeprefix("/world/").removesuffix("/position")
+        if role in positions:
+            batch = chunk.to_record_batch()
+            rows = zip(batch.column("sim_time").to_pylist(), batch.column("Points2D:positions").to_pylist())
+            positions[role] += [p[0] for _, p in sorted(rows, key=lambda r: r[0])]
+    summary = json.loads((recorded / "summary.json").read_text())
+    for role in positions:
+        assert len(positions[role]) == summary["steps"]
+        last = positions[role][-1]
+        assert last[0] == pytest.approx(summary["final"][role]["x"], abs=1e-4)
+        assert last[1] == pytest.approx(summary["final"][role]["y"], abs=1e-4)
+
+
+def test_bag_is_driving_data_for_build_tpm(recorded, tmp_path):
+    from policy_tools.cli import main
+    from policy_tools.tpm import TPM
+
+    out = tmp_path / "lkv_from_bag.npz"
+    assert main(["build-tpm", "--role", "lkv", "--bag", str(recorded), "--out", str(out)]) == 0
+    tpm = TPM.load(out)
+    src = tpm.provenance["sources"][0]
+    assert src["format"] == "rosbag2/mcap" and src["interactions"] == 1
+    assert tpm.provenance["samples"] > 0
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_web_viewer_in_headless_chromium(recorded, tmp_path):
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if not chromium:
+        pytest.skip("Debian's chromium is not installed (.ci/run installs it): no real-browser check here")
+    from rerun_screenshot import screenshot
+
+    png = screenshot(recorded / "run.rrd", chromium, _free_port(), _free_port(), _free_port(), tmp_path)
+    artifacts = Path(os.environ.get("TEST_ARTIFACTS", Path(__file__).resolve().parent.parent / "test-artifacts"))
+    artifacts.mkdir(parents=True, exist_ok=True)
+    shutil.copy(png, artifacts / "rerun_web_viewer.png")
+    from PIL import Image
+
+    img = np.asarray(Image.open(png).convert("RGB"), float)
+    assert img.shape[0] >= 600 and img.shape[1] >= 800
+    assert img.std() > 10  # a rendered viewer, not a blank page
