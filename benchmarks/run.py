@@ -172,16 +172,60 @@ def bench_ros(lines: list[str]) -> None:
               "| job | steps | wall s | steps/s | real-time factor | ratio to ping-pong |", "|---|---|---|---|---|---|"]
     lines.append(f"| bare DDS ping-pong, 1 clock + 5 repliers (baseline) | {ping['ticks']} | {ping['wall_s']:.1f} | "
                  f"{ping['ticks_per_s']:.0f} | - | 1.0 |")
+    seed = _full_length_seed()  # an IDM/GT run into the 20 s time limit: a full-length scenario
+    recorded = {}
+    for label, extra in (("without recorder", ["--no-record"]), ("with mcap_recorder", ["--no-rrd"])):
+        with tempfile.TemporaryDirectory() as tmp:
+            subprocess.run(["bash", str(ROOT / "ros2_ws/launch/run_scenario.sh"), "--lkv", "idm", "--lcv", "gt", "--seed",
+                            str(seed), "--out", tmp, *extra], env=env, capture_output=True, timeout=600)
+            st = json.loads((Path(tmp) / "clock_stats.json").read_text())
+            if extra == ["--no-rrd"]:
+                from policy_tools.data.bag import read_bag
+
+                recorded = {"messages": sum(1 for _ in read_bag(tmp)), **st}
+        lines.append(f"| full graph {label}: 2 vehicles, 2 drivers, supervisor, clock (20 s scenario, dt 0.05) | "
+                     f"{st['steps']} | {st['wall_s']:.1f} | {st['steps_per_s']:.0f} | {st['real_time_factor']:.1f} | "
+                     f"{st['steps_per_s'] / ping['ticks_per_s']:.2f} |")
+    print("\n".join(lines[-3:]), flush=True)
+    lines += ["", f"The recorder stored {recorded['messages']} messages of the recorded run, "
+              f"{recorded['messages'] / recorded['wall_s']:.0f} messages/s at the simulator's lockstep pace.", ""]
+
+
+def bench_bag_writer(lines: list[str]) -> None:
+    """The recorder's write path (CDR bytes into zstd-chunked MCAP with the flushes of a run) against
+    serialising the same messages alone, in messages/s."""
+    import tempfile
+
+    from nav_msgs.msg import Odometry
+    from rclpy.serialization import serialize_message
+
+    from sim_bridge.recording.bag_writer import BagWriter
+
+    n = 50_000
+    msgs = []
+    for k in range(n):
+        m = Odometry()
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(k * 50_000_000, 1_000_000_000)
+        m.pose.pose.position.x = 0.7 * k
+        msgs.append(m)
+    t = time.perf_counter()
+    raw = [serialize_message(m) for m in msgs]
+    base = n / (time.perf_counter() - t)
     with tempfile.TemporaryDirectory() as tmp:
-        # seed 2 of IDM/GT runs into the 20 s time limit: a full-length scenario
-        subprocess.run(["bash", str(ROOT / "ros2_ws/launch/run_scenario.sh"), "--lkv", "idm", "--lcv", "gt", "--seed",
-                        str(_full_length_seed()), "--out", tmp], env=env, capture_output=True, timeout=600)
-        st = json.loads((Path(tmp) / "clock_stats.json").read_text())
-    lines.append(f"| full graph: 2 vehicles, 2 drivers, supervisor, clock (20 s scenario, dt 0.05) | {st['steps']} | "
-                 f"{st['wall_s']:.1f} | {st['steps_per_s']:.0f} | {st['real_time_factor']:.1f} | "
-                 f"{st['steps_per_s'] / ping['ticks_per_s']:.2f} |")
-    print("\n".join(lines[-2:]), flush=True)
-    lines.append("")
+        w = BagWriter(Path(tmp) / "bench")
+        w.add_topic("/lkv/odom", "nav_msgs/msg/Odometry")
+        t = time.perf_counter()
+        for k, data in enumerate(raw):
+            w.write("/lkv/odom", k * 50_000_000, data)
+            if k % 140 == 139:  # a flush per simulated second of a run (7 step topics x 20 steps)
+                w.flush()
+        w.close()
+        rate = n / (time.perf_counter() - t)
+    lines += ["## Recorder write path (in-process, nav_msgs/Odometry)", "",
+              "| job | messages/s | ratio to serialise alone |", "|---|---|---|",
+              f"| serialize_message alone (baseline) | {base:.0f} | 1.0 |",
+              f"| BagWriter.write with a flush per simulated second | {rate:.0f} | {rate / base:.2f} |", ""]
+    print("\n".join(lines[-4:-1]), flush=True)
 
 
 def _full_length_seed() -> int:
@@ -191,10 +235,13 @@ def _full_length_seed() -> int:
     return next(s for s in range(100) if run_one("idm", "gt", s, ScenarioConfig())["end_reason"] == "timeout")
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
+    """Run every benchmark, or those named on the command line (e.g. ``ros bag_writer``)."""
+    names = sys.argv[1:] if argv is None else argv
     lines = ["# Benchmarks", "", f"Measured {time.strftime('%Y-%m-%d')} on {os.cpu_count()} cores.", ""]
-    for bench in (bench_default_solves, bench_baselines, bench_lookup, bench_evaluation, bench_ros):
-        bench(lines)
+    for bench in (bench_default_solves, bench_baselines, bench_lookup, bench_evaluation, bench_ros, bench_bag_writer):
+        if not names or bench.__name__.removeprefix("bench_") in names:
+            bench(lines)
     OUT.write_text("\n".join(lines) + "\n")
     print(f"wrote {OUT}")
     return 0

@@ -10,7 +10,6 @@ import socket
 import subprocess
 import sys
 import time
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -42,7 +41,7 @@ def _rosbags_read(bag: Path):
 
     with AnyReader([bag]) as reader:
         conns = {c.topic: c for c in reader.connections}
-        msgs = [(c.topic, t, reader.deserialize(d, c.msgtype)) for c, t, d in reader.messages()]
+        msgs = [(c.topic, t, reader.deserialize(d, c.msgtype), bytes(d)) for c, t, d in reader.messages()]
     return conns, msgs
 
 
@@ -54,21 +53,23 @@ def test_two_independent_readers_agree_with_the_run(recorded):
     for topic, msgtype in TYPES.items():
         assert conns[topic].msgtype == msgtype, topic
     assert "/rosout" not in conns and "/parameter_events" not in conns
-    counts = {t: Counter(round(ts / DT_NS) for tp, ts, _ in msgs if tp == t) for t in STEP_TOPICS}
     n = summary["steps"]
-    for t in STEP_TOPICS:  # one message per step (step 0 may be repeated while the clock held it)
-        assert set(counts[t]) >= set(range(n - 1)), t
-        assert all(c == 1 for k, c in counts[t].items() if k > 0), t
-    assert counts["/clock"][n - 1] == 1 and max(counts["/lkv/odom"]) == n - 1
+    for t in STEP_TOPICS:  # every step's message; the clock repeats a step while it waits, and so do the others
+        steps: dict[int, set[bytes]] = {}
+        for tp, ts, _, raw in msgs:
+            if tp == t:
+                steps.setdefault(round(ts / DT_NS), set()).add(raw)
+        assert sorted(steps) == list(range(n)), t
+        assert all(len(v) == 1 for v in steps.values()), f"{t}: a repeated step with other content"
     # log time is simulation time: each odometry is logged at its own stamp
-    for tp, ts, m in msgs:
+    for tp, ts, m, _ in msgs:
         if tp.endswith("/odom"):
             assert ts == m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
     # values against the run's own summary
     from sim_bridge.core import metrics
 
     odom = {r: {} for r in ("lkv", "lcv")}
-    for tp, ts, m in msgs:
+    for tp, ts, m, _ in msgs:
         if tp.endswith("/odom"):
             odom[tp.split("/")[1]][round(ts / DT_NS)] = m
     pose = {r: np.array([[o.pose.pose.position.x, o.pose.pose.position.y, 2 * np.arctan2(o.pose.pose.orientation.z,
@@ -100,7 +101,7 @@ def test_two_independent_readers_agree_with_the_run(recorded):
     assert all("offered_qos_profiles" in c.metadata for c in summ.channels.values())
     assert len(decoded) == len(msgs) == meta["message_count"]
     x2 = [d.pose.pose.position.x for tp, _, d in decoded if tp == "/lcv/odom"]
-    x1 = [m.pose.pose.position.x for tp, _, m in msgs if tp == "/lcv/odom"]
+    x1 = [m.pose.pose.position.x for tp, _, m, _ in msgs if tp == "/lcv/odom"]
     assert x1 == x2
     # the run's parameters, seed and policy hashes as MCAP metadata
     from policy_tools.npzfile import sha256_of
@@ -164,8 +165,12 @@ def test_killed_recorder_leaves_a_readable_bag(tmp_path):
 
 
 def test_replay_gives_the_recorded_stamps_and_metrics(recorded, tmp_path):
+    from geometry_msgs.msg import AccelStamped
+
     env = ros_env()
     listener = Listener(int(env["ROS_DOMAIN_ID"]))
+    for t in ("/lkv/accel", "/lcv/accel", "/lkv/cmd", "/lcv/cmd"):  # so that the player can wait for it on every topic
+        listener.node.create_subscription(AccelStamped, t, lambda m: None, 200)
     summary = json.loads((recorded / "summary.json").read_text())
     out = tmp_path / "replay"
     out.mkdir()
@@ -174,7 +179,7 @@ def test_replay_gives_the_recorded_stamps_and_metrics(recorded, tmp_path):
                             "-p", f"out:={out}", "-p", "lkv_model:=sdp", "-p", "lcv_model:=sdp"], env=env,
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        play = subprocess.run([str(exe / "bag_player"), str(recorded), "--rate", "4", "--wait-for-subscribers",
+        play = subprocess.run([str(exe / "bag_player"), str(recorded), "--rate", "4", "--wait-for-subscribers", "2",
                                "--topics", "/lkv/odom", "/lcv/odom", "/lkv/accel", "/lcv/accel", "/lkv/cmd", "/lcv/cmd",
                                "/clock"], env=env, capture_output=True, text=True, timeout=120)
         assert play.returncode == 0, play.stderr
@@ -199,12 +204,7 @@ def test_replay_gives_the_recorded_stamps_and_metrics(recorded, tmp_path):
     assert ticks.max() == max(m.log_time for m in read_bag(recorded, {"/lkv/odom"}))
 
 
-def test_rrd_verifies_and_holds_the_positions(recorded):
-    rerun = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
-    rrd = recorded / "run.rrd"
-    r = subprocess.run([rerun, "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120,
-                       env=dict(os.environ, RERUN_ANALYTICS="0"))
-    assert r.returncode == 0, r.stdout + r.stderr
+def _rrd_positions(rrd: Path) -> dict[str, list]:
     from rerun.chunk import RrdReader
 
     positions: dict[str, list] = {"lkv": [], "lcv": []}
@@ -214,12 +214,35 @@ def test_rrd_verifies_and_holds_the_positions(recorded):
             batch = chunk.to_record_batch()
             rows = zip(batch.column("sim_time").to_pylist(), batch.column("Points2D:positions").to_pylist())
             positions[role] += [p[0] for _, p in sorted(rows, key=lambda r: r[0])]
+    return positions
+
+
+def test_rrd_verifies_and_holds_the_positions(recorded):
+    rerun = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
+    rrd = recorded / "run.rrd"
+    r = subprocess.run([rerun, "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ, RERUN_ANALYTICS="0"))
+    assert r.returncode == 0, r.stdout + r.stderr
+    positions = _rrd_positions(rrd)
     summary = json.loads((recorded / "summary.json").read_text())
     for role in positions:
         assert len(positions[role]) == summary["steps"]
         last = positions[role][-1]
         assert last[0] == pytest.approx(summary["final"][role]["x"], abs=1e-4)
         assert last[1] == pytest.approx(summary["final"][role]["y"], abs=1e-4)
+
+
+def test_live_rerun_bridge_logs_the_run(tmp_path):
+    out = tmp_path / "live"
+    r = run_script(["--seed", "1", "--no-record", "--rerun", "save", "--out", str(out)], ros_env())
+    assert r.returncode == 0, r.stderr
+    assert not (out / "metadata.yaml").exists()
+    summary = json.loads((out / "summary.json").read_text())
+    positions = _rrd_positions(out / "live.rrd")
+    for role in positions:  # every step, once, and the final state of the run
+        assert len(positions[role]) == summary["steps"]
+        assert positions[role][-1][0] == pytest.approx(summary["final"][role]["x"], abs=1e-4)
+    assert not node_processes()
 
 
 def test_bag_is_driving_data_for_build_tpm(recorded, tmp_path):

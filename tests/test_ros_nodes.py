@@ -9,7 +9,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -104,7 +103,8 @@ def test_colcon_build(tmp_path):
     r = subprocess.run([colcon, "build"], cwd=ws, capture_output=True, text=True, timeout=300, env=ros_env())
     assert r.returncode == 0, r.stdout + r.stderr
     lib = ws / "install" / "lane_change_sim" / "lib" / "lane_change_sim"
-    for exe in ("sim_clock", "vehicle_dynamics", "sdp_driver", "idm_driver", "gt_driver", "scenario_supervisor"):
+    for exe in ("sim_clock", "vehicle_dynamics", "sdp_driver", "idm_driver", "gt_driver", "scenario_supervisor",
+                "mcap_recorder", "bag_player", "rerun_bridge", "bag_tools"):
         assert (lib / exe).is_file(), exe
     assert (ws / "install" / "lane_change_sim" / "share" / "ament_index" / "resource_index" / "packages"
             / "lane_change_sim").is_file()

@@ -126,21 +126,22 @@ driver_args() {  # role kind policy
 }
 want() { [ "$ONLY" = all ] || [[ ",$ONLY," == *",$1,"* ]]; }
 RUN_TOPICS=/clock,/run/status,/run/initial_conditions,/lkv/odom,/lcv/odom,/lkv/accel,/lcv/accel,/lkv/cmd,/lcv/cmd
-AWAIT=false
+AWAIT=""
 if want core && [ $RECORD = 1 ]; then
   start mcap_recorder mcap_recorder -p "out:=$OUT" -p "required_topics:=$RUN_TOPICS" \
     -p "run_args:='${ARGS//\'/}'"
-  AWAIT=true
+  AWAIT=mcap_recorder
 fi
 if want core && [ -n "$RERUN" ]; then
   start rerun_bridge rerun_bridge -p "sink:=$RERUN" -p "out:=$OUT/live.rrd"
+  AWAIT="${AWAIT:+$AWAIT,}rerun_bridge"
 fi
 if want core; then
   start scenario_supervisor scenario_supervisor "${COMMON[@]}" -p "seed:=$SEED" -p "condition:=$CONDITION" \
     -p "t_max:=$DURATION" -p "decision_dt:=$DECISION_DT" -p "vehicle_model:=$MODEL" -p "out:=$OUT" \
     -p "lkv_model:=$LKV${LKV_POLICY:+:$LKV_POLICY}" -p "lcv_model:=$LCV${LCV_POLICY:+:$LCV_POLICY}"
   start sim_clock sim_clock "${COMMON[@]}" -p "mode:=$MODE" -p "speed:=$SPEED" -p "t_max:=$DURATION" \
-    -p "hold_start_s:=$START_DELAY" -p "stats_file:=$OUT/clock_stats.json" -p "await_recorder:=$AWAIT"
+    -p "hold_start_s:=$START_DELAY" -p "stats_file:=$OUT/clock_stats.json" -p "await_observers:='$AWAIT'"
 fi
 for role in lkv lcv; do
   want "$role" || continue

@@ -217,9 +217,9 @@ def _stamped(msgtype: str) -> bool:
 
 def header_stamp_ns(msgtype: str, data: bytes) -> int | None:
     """The header stamp (or leading time) of a CDR message in ns, read without deserialising it;
-    None when the type has none or the stamp is zero."""
+    None when the type has none.  A zero stamp is t = 0 of the simulation, not "unset": the nodes of
+    this simulator stamp every message with its step's time."""
     if not _stamped(msgtype) or len(data) < 12:
         return None
     sec, nsec = struct.unpack_from("<iI" if data[1] == 1 else ">iI", data, 4)
-    ns = sec * 1_000_000_000 + nsec
-    return ns if ns > 0 else None
+    return sec * 1_000_000_000 + nsec

@@ -1,7 +1,7 @@
 """bag_player: replays a recorded bag onto DDS, like ``ros2 bag play --clock``.
 
   bag_player BAG [--rate R] [--topics T ...] [--exclude T ...] [--remap FROM:=TO ...] [--no-clock]
-             [--clock-hz HZ] [--delay S] [--wait-for-subscribers] [--ros-args ...]
+             [--clock-hz HZ] [--delay S] [--wait-for-subscribers [N]] [--ros-args ...]
 
 Messages go out unchanged (the recorded CDR bytes, so header stamps are the recorded ones) at their
 recorded simulation times scaled by ``--rate``, each topic with the QoS its publishers offered during
@@ -41,8 +41,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--no-clock", action="store_true", help="do not publish /clock from the bag's time")
     p.add_argument("--clock-hz", type=float, default=100.0, help="/clock rate in wall Hz (default 100)")
     p.add_argument("--delay", type=float, default=1.0, help="wall seconds between discovery and the first message")
-    p.add_argument("--wait-for-subscribers", action="store_true",
-                   help="wait (up to 60 s) until every played topic has a subscriber")
+    p.add_argument("--wait-for-subscribers", type=int, nargs="?", const=1, default=0, metavar="N",
+                   help="wait (up to 60 s) until every played topic has N subscribers (default 1)")
     a = p.parse_args(argv)
     if a.rate <= 0:
         p.error(f"--rate must be > 0, got {a.rate}")
@@ -77,7 +77,8 @@ def play(node: Node, a: argparse.Namespace) -> int:
     log.info(f"playing {len(msgs)} messages on {len(pubs)} topics from {a.bag} at {a.rate}x")
     if a.wait_for_subscribers:
         limit = time.monotonic() + 60.0
-        while rclpy.ok() and time.monotonic() < limit and not all(p.get_subscription_count() for p in pubs.values()):
+        while rclpy.ok() and time.monotonic() < limit and not all(p.get_subscription_count() >= a.wait_for_subscribers
+                                                                  for p in pubs.values()):
             rclpy.spin_once(node, timeout_sec=0.05)
     end = time.monotonic() + a.delay
     while rclpy.ok() and time.monotonic() < end:

@@ -25,11 +25,16 @@ from std_msgs.msg import String
 
 from sim_bridge.core.vehicle import VehicleState
 
-#: reliable, keep-last 20: replies from several publishers on one topic must not overwrite each other
-RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20, reliability=ReliabilityPolicy.RELIABLE)
+#: reliable, keep-last 1000: replies from several publishers on one topic must not overwrite each other, and
+#: observers (recorder, viewer) may fall behind the lockstep by up to 1000 steps without losing a message
+RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 #: the run's initial conditions, latched for late joiners
 LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+#: /observers/ready: each observer (recorder, viewer) latches its node name once it sees every run topic
+OBSERVERS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 ROLES = ("lkv", "lcv")
 EXIT_CODES = {"completed": 0, "collision": 10, "timeout": 11, "fault": 20, "error": 2}
@@ -108,6 +113,23 @@ def stop_on_run_end(node: Node) -> None:
             node.exit_code = 0
     node.create_subscription(DiagnosticArray, "/run/status", on_status, RELIABLE)
     node.create_subscription(DiagnosticArray, "/sim_clock/status", on_status, RELIABLE)
+
+
+def report_ready(node: Node, is_ready: Callable[[], bool]) -> None:
+    """Publish ``node``'s name on /observers/ready (latched) once ``is_ready()`` holds (checked on a
+    wall-clock timer).  Observers call it ready once a message of every run topic has arrived: a matched
+    subscription alone is not enough, as each publisher may match it later."""
+    from rclpy.clock import Clock as RclClock
+    from rclpy.clock import ClockType
+
+    pub = node.create_publisher(String, "/observers/ready", OBSERVERS)
+    state = {"done": False}
+
+    def check() -> None:
+        if not state["done"] and is_ready():
+            state["done"] = True
+            pub.publish(String(data=node.get_name()))
+    node.create_timer(0.1, check, clock=RclClock(clock_type=ClockType.STEADY_TIME))
 
 
 def json_msg(obj: Any) -> String:

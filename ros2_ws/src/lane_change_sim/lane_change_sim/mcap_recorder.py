@@ -10,7 +10,8 @@ sha256, parameters) and the scenario's arguments go in as MCAP metadata records 
 The bag is flushed every ``flush_period_s`` of simulation time (and every 2 s of wall time), so a
 killed recorder leaves a bag readable up to the last flush (``bag_tools reindex`` completes it).
 SIGINT / SIGTERM and the end of the run close it cleanly.  Once subscribed to every topic named in
-``required_topics`` it publishes ``/recorder/ready`` (latched), which the clock can wait for.
+``required_topics`` and a message of each has arrived, it reports on ``/observers/ready``; the clock can
+hold step 0 (repeating it) until then, so the bag holds step 0 of every topic.
 """
 from __future__ import annotations
 
@@ -24,11 +25,10 @@ from rclpy.clock import Clock as RclClock
 from rclpy.clock import ClockType
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from std_msgs.msg import String
 
 from sim_bridge.recording.bag_writer import BagWriter, header_stamp_ns, qos_profile
 
-from .common import LATCHED, StartupError, declare, run, stop_on_run_end
+from .common import StartupError, declare, report_ready, run, stop_on_run_end
 
 #: topics whose JSON payload also goes into the bag's metadata records, by record name
 METADATA_TOPICS = {"/run/initial_conditions": "run", "/lkv/driver_info": "lkv_driver", "/lcv/driver_info": "lcv_driver"}
@@ -49,8 +49,8 @@ class McapRecorder(Node):
         chunk = declare(self, "chunk_size", 262144, "MCAP chunk size, bytes", 1024, 64 * 1024 * 1024)
         compression = declare(self, "compression", "zstd", "chunk compression", choices=("zstd", "lz4", "none"))
         period = declare(self, "discovery_period_s", 0.1, "how often to look for new topics, wall s", 0.01, 10.0)
-        required = declare(self, "required_topics", "", "comma-separated topics to be subscribed before "
-                           "/recorder/ready is published")
+        required = declare(self, "required_topics", "", "comma-separated topics a message of which must "
+                           "have arrived before it reports ready on /observers/ready")
         run_args = declare(self, "run_args", "", "the scenario's arguments, stored as metadata 'scenario'")
         if not out:
             raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'out' is empty: give the bag folder")
@@ -68,8 +68,8 @@ class McapRecorder(Node):
             self.bag.add_metadata("scenario", {"args": run_args})
         self.required = {t.strip() for t in required.split(",") if t.strip()}
         self.subs: dict[str, object] = {}
-        self.ready_pub = self.create_publisher(String, "/recorder/ready", LATCHED)
-        self.ready = False
+        self.seen: set[str] = set()
+        report_ready(self, lambda: self.required <= self.seen)
         self.exit_code = None
         self.last_flush_ns = 0
         self.dirty = False
@@ -96,7 +96,7 @@ class McapRecorder(Node):
         for topic, types in self.get_topic_names_and_types():
             if topic in self.subs or not self.include.search(topic) or self.exclude.search(topic):
                 continue
-            if topic == "/recorder/ready" or not self.get_publishers_info_by_topic(topic):
+            if not self.get_publishers_info_by_topic(topic):
                 continue
             msgtype = types[0]
             try:
@@ -110,9 +110,6 @@ class McapRecorder(Node):
             self.subs[topic] = self.create_subscription(cls, topic, lambda data, t=topic, m=msgtype: self._on(t, m, data),
                                                         qos, raw=True)
             self.get_logger().info(f"recording {topic} ({msgtype})")
-        if not self.ready and self.required <= {t for t, s in self.subs.items() if s is not None and s.get_publisher_count()}:
-            self.ready = True
-            self.ready_pub.publish(String(data=json.dumps(sorted(t for t, s in self.subs.items() if s is not None))))
 
     def _on(self, topic: str, msgtype: str, data: bytes) -> None:
         if self.bag.closed:
@@ -120,6 +117,7 @@ class McapRecorder(Node):
         now = self.get_clock().now().nanoseconds
         t = header_stamp_ns(msgtype, data)
         self.bag.write(topic, t if t is not None else now, data)
+        self.seen.add(topic)
         self.received += 1
         self.dirty = True
         if topic in METADATA_TOPICS:

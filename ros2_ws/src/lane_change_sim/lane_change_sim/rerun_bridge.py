@@ -15,7 +15,7 @@ from std_msgs.msg import String
 
 from sim_bridge.recording.rerun_view import TOPICS, RunView, blueprint
 
-from .common import LATCHED, RELIABLE, StartupError, declare, run, stop_on_run_end
+from .common import LATCHED, RELIABLE, StartupError, declare, report_ready, run, stop_on_run_end
 
 CLASSES = {"nav_msgs/msg/Odometry": Odometry, "geometry_msgs/msg/AccelStamped": AccelStamped,
            "diagnostic_msgs/msg/DiagnosticArray": DiagnosticArray, "std_msgs/msg/String": String}
@@ -49,10 +49,16 @@ class RerunBridge(Node):
             raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'sink' ({sink}): {exc}") from None
         self.view = RunView(self.rec)
         self.exit_code = None
+        self.seen: set[str] = set()
         for topic, msgtype in TOPICS.items():
             qos = LATCHED if topic == "/run/initial_conditions" else RELIABLE
-            self.create_subscription(CLASSES[msgtype], topic, lambda m, t=topic: self.view.on_message(t, m), qos)
+            self.create_subscription(CLASSES[msgtype], topic, lambda m, t=topic: self._on(t, m), qos)
+        report_ready(self, lambda: self.seen >= set(TOPICS) - {"/sim_clock/status"})
         stop_on_run_end(self)
+
+    def _on(self, topic: str, msg) -> None:
+        self.seen.add(topic)
+        self.view.on_message(topic, msg)
 
     def destroy_node(self) -> None:
         self.rec.flush()

@@ -28,7 +28,7 @@ from std_msgs.msg import String
 from .common import (
     END_STATES,
     EXIT_CODES,
-    LATCHED,
+    OBSERVERS,
     RELIABLE,
     ROLES,
     declare,
@@ -56,8 +56,8 @@ class SimClock(Node):
         self.hold_start = declare(self, "hold_start_s", 2.0, "wall time step 0 is held so that observers "
                                   "(recorders, viewers, tests) are discovered before the run moves", 0.0, 60.0)
         self.t_max = declare(self, "t_max", 20.0, "simulated time limit, s (a safety net: the supervisor ends runs)", 0.1, 3600.0)
-        self.await_recorder = declare(self, "await_recorder", False, "hold step 0 until the recorder reports "
-                                      "/recorder/ready (every run topic subscribed)")
+        observers = declare(self, "await_observers", "", "comma-separated observer nodes (mcap_recorder, "
+                            "rerun_bridge) that step 0 is held for until they report on /observers/ready")
         self.stats_file = declare(self, "stats_file", "", "write steps, wall time and steps/s here at the end ('' = no)")
         self.dt_ns = dt_to_ns(self.dt)
         humans = {h.strip() for h in human.split(",") if h.strip()}
@@ -73,8 +73,8 @@ class SimClock(Node):
             self.create_subscription(Odometry, f"/{r}/odom", lambda m, t=f"{r}/odom": self._answer(t, m.header.stamp), RELIABLE)
             self.create_subscription(AccelStamped, f"/{r}/cmd", lambda m, t=f"{r}/cmd": self._answer(t, m.header.stamp), RELIABLE)
         self.create_subscription(DiagnosticArray, "/run/status", self._on_status, RELIABLE)
-        self.recorder_ready = not self.await_recorder
-        self.create_subscription(String, "/recorder/ready", self._on_recorder_ready, LATCHED)
+        self.awaited = {o.strip() for o in observers.split(",") if o.strip()}
+        self.create_subscription(String, "/observers/ready", self._on_observer_ready, OBSERVERS)
         # a wall-clock timer: this node owns simulation time, so it must not wait on it
         self.create_timer(0.05, self._watchdog, clock=RclClock(clock_type=ClockType.STEADY_TIME))
         self._publish()
@@ -82,11 +82,13 @@ class SimClock(Node):
     def _publish(self) -> None:
         self.pub.publish(Clock(clock=stamp(self.k, self.dt_ns)))
 
-    def _on_recorder_ready(self, _: String) -> None:
-        if not self.recorder_ready:
-            self.recorder_ready = True
-            # hold step 0 at least 0.5 s more: the recorder then sees step 0 repeated by every participant
-            self.started = min(self.started, time.monotonic() - self.hold_start + 0.5)
+    def _on_observer_ready(self, msg: String) -> None:
+        if msg.data in self.awaited:
+            self.awaited.discard(msg.data)
+            # hold step 0 at least 1 s more, repeating it: the observer then sees step 0 from every participant
+            # (its subscriptions are matched, but each publisher may match it a little later)
+            self.started = min(self.started, time.monotonic() - self.hold_start + 1.0)
+            self._publish()
             self._publish()
 
     def _answer(self, topic: str, t) -> None:
@@ -107,7 +109,7 @@ class SimClock(Node):
             return
         if self.mode == "realtime" and time.monotonic() - self.last_tick < self.dt / self.speed:
             return
-        if self.k == 0 and (not self.recorder_ready or time.monotonic() - self.started < self.hold_start):
+        if self.k == 0 and (self.awaited or time.monotonic() - self.started < self.hold_start):
             return
         if (self.k + 1) * self.dt > self.t_max + 1e-9:
             return
@@ -134,7 +136,7 @@ class SimClock(Node):
         if waited > limit:
             missing = [t for t, s in self.seen.items() if s < self.k]
             names = ", ".join([f"{OWNERS[t]} ({'/' + t})" for t in missing]
-                              + ([] if self.recorder_ready else ["/mcap_recorder (/recorder/ready)"]))
+                              + [f"/{o} (/observers/ready)" for o in sorted(self.awaited)])
             msg = f"{names} stopped answering at t = {self.k * self.dt:.2f} s (no reply for {waited:.1f} s)"
             self.get_logger().error(msg)
             self.status_pub.publish(status_msg("sim_clock", "fault", msg, self.k, self.dt_ns,
