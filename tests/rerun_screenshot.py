@@ -6,6 +6,7 @@ import base64
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -37,14 +38,14 @@ def screenshot(rrd: Path, chromium: str, web_port: int, grpc_port: int, devtools
     rerun = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
     env = dict(os.environ, RERUN_ANALYTICS="0")
     viewer = subprocess.Popen([rerun, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web_port),
-                               "--port", str(grpc_port), str(rrd)], env=env, stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT)
+                               "--port", str(grpc_port), str(rrd)], env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, start_new_session=True)
     browser = None
     try:
         _wait_http(f"http://127.0.0.1:{web_port}/", 60)
         browser = subprocess.Popen([chromium, *CHROMIUM_FLAGS, f"--remote-debugging-port={devtools_port}",
                                     f"--user-data-dir={work / 'chromium-profile'}", "about:blank"],
-                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         pages = json.loads(_wait_http(f"http://127.0.0.1:{devtools_port}/json/list", 60))
         page = next(p for p in pages if p.get("type") == "page")
         ws = websocket.create_connection(page["webSocketDebuggerUrl"], timeout=60)
@@ -68,10 +69,12 @@ def screenshot(rrd: Path, chromium: str, web_port: int, grpc_port: int, devtools
         out.write_bytes(base64.b64decode(data))
         return out
     finally:
-        for p in (browser, viewer):
+        for p in (browser, viewer):  # each in its own session: stop the whole group (the rerun wrapper's child too)
             if p is not None:
-                p.terminate()
-                try:
-                    p.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+                for sig in (signal.SIGTERM, signal.SIGKILL):
+                    try:
+                        os.killpg(p.pid, sig)
+                        p.wait(timeout=10)
+                        break
+                    except (ProcessLookupError, subprocess.TimeoutExpired):
+                        pass

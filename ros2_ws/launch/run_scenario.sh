@@ -18,8 +18,11 @@ usage() {
   sed -n '2,12p' "$0" | sed 's/^# \{0,1\}//'
   cat <<'EOF'
 options:
-  --lkv sdp|idm            the LKV's decision-maker (default sdp; human drivers arrive with the teleop nodes)
-  --lcv sdp|gt             the LCV's decision-maker (default sdp)
+  --lkv sdp|idm|human      the LKV's decision-maker (default sdp)
+  --lcv sdp|gt|human       the LCV's decision-maker (default sdp); human: a person drives it (real time)
+  --input keyboard|joystick  how the person drives (default keyboard: teleop_keyboard in this terminal;
+                           joystick: teleop_joystick on /joy, fed by joy_publisher unless --no-joy-publisher)
+  --no-joy-publisher       /joy comes from elsewhere (the ROS joy driver: ros2 run joy joy_node)
   --lkv-policy P           SDP policy for the LKV: a .npz file or a character (aggressive, conservative)
   --lcv-policy P           SDP policy for the LCV
   --seed N                 initial conditions and sensing noise (default 0)
@@ -33,7 +36,7 @@ options:
   --dt S                   simulation step, s (default 0.05)
   --decision-dt S          decision period, s (default 0.1)
   --vehicle-model M        point_mass (default), ks or st
-  --realtime [SPEED]       pace the clock to the wall clock (default lockstep)
+  --realtime [SPEED]       pace the clock to the wall clock (default lockstep; with a human driver, 1.0)
   --network                discover peers on the network (sets ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET)
   --start-delay S          hold step 0 for S wall seconds so observers are discovered (default 2)
   --only GROUPS            start only some of: lkv (its dynamics and driver), lcv, core (clock and
@@ -43,7 +46,7 @@ EOF
 
 LKV=sdp; LCV=sdp; LKV_POLICY=""; LCV_POLICY=""; SEED=0; CONDITION=nominal; OUT=""; DURATION=20.0
 DT=0.05; DECISION_DT=0.1; MODEL=point_mass; MODE=lockstep; SPEED=1.0; ONLY=all; START_DELAY=2.0
-RECORD=1; RRD=1; RERUN=""; ARGS="$*"
+RECORD=1; RRD=1; RERUN=""; ARGS="$*"; INPUT=keyboard; JOY_PUBLISHER=1
 while [ $# -gt 0 ]; do
   case "$1" in
     --lkv) LKV="$2"; shift 2 ;;
@@ -62,16 +65,23 @@ while [ $# -gt 0 ]; do
     --only) ONLY="$2"; shift 2 ;;
     --start-delay) START_DELAY="$2"; shift 2 ;;
     --no-record) RECORD=0; shift ;;
+    --input) INPUT="$2"; shift 2 ;;
+    --no-joy-publisher) JOY_PUBLISHER=0; shift ;;
     --no-rrd) RRD=0; shift ;;
     --rerun) RERUN="$2"; shift 2 ;;
     -h|--help) usage; exit 0 ;;
     *) echo "run_scenario.sh: unknown option $1 (see --help)" >&2; exit 64 ;;
   esac
 done
-case "$LKV" in sdp|idm) ;; human) echo "run_scenario.sh: --lkv human needs the teleop nodes (not built yet)" >&2; exit 64 ;;
-  *) echo "run_scenario.sh: --lkv must be sdp or idm, got '$LKV'" >&2; exit 64 ;; esac
-case "$LCV" in sdp|gt) ;; human) echo "run_scenario.sh: --lcv human needs the teleop nodes (not built yet)" >&2; exit 64 ;;
-  *) echo "run_scenario.sh: --lcv must be sdp or gt, got '$LCV'" >&2; exit 64 ;; esac
+case "$LKV" in sdp|idm|human) ;; *) echo "run_scenario.sh: --lkv must be sdp, idm or human, got '$LKV'" >&2; exit 64 ;; esac
+case "$LCV" in sdp|gt|human) ;; *) echo "run_scenario.sh: --lcv must be sdp, gt or human, got '$LCV'" >&2; exit 64 ;; esac
+case "$INPUT" in keyboard|joystick) ;; *) echo "run_scenario.sh: --input must be keyboard or joystick" >&2; exit 64 ;; esac
+HUMAN=""
+[ "$LKV" = human ] && HUMAN=lkv
+[ "$LCV" = human ] && HUMAN="${HUMAN:+$HUMAN,}lcv"
+if [ -n "$HUMAN" ]; then
+  MODE=realtime  # a person drives: the clock follows the wall clock (--realtime SPEED changes the pace)
+fi
 [ -n "$OUT" ] || OUT="bags/$LKV-$LCV-$SEED-$(date +%Y%m%d-%H%M%S)"
 case "$RERUN" in ""|spawn|serve|connect|save) ;; *) echo "run_scenario.sh: --rerun must be spawn, serve, connect or save" >&2; exit 64 ;; esac
 if [ -e "$OUT/metadata.yaml" ] || ls "$OUT"/*.mcap >/dev/null 2>&1; then
@@ -104,7 +114,11 @@ start() {  # start NAME EXE ARGS...
   cmd="$(exe "$2")" || exit 2
   shift 2
   # shellcheck disable=SC2086
-  $cmd --ros-args --log-level "${LOG_LEVEL:-warn}" --params-file "$PARAMS" -p use_sim_time:=true "$@" >"$OUT/logs/$name.log" 2>&1 &
+  if [ "${STDIO:-}" = tty ]; then
+    $cmd --ros-args --log-level "${LOG_LEVEL:-warn}" --params-file "$PARAMS" -p use_sim_time:=true "$@" </dev/tty >/dev/tty 2>"$OUT/logs/$name.log" &
+  else
+    $cmd --ros-args --log-level "${LOG_LEVEL:-warn}" --params-file "$PARAMS" -p use_sim_time:=true "$@" >"$OUT/logs/$name.log" 2>&1 &
+  fi
   NAMES+=("$name"); PIDS+=("$!")
 }
 stop_all() {
@@ -125,6 +139,11 @@ driver_args() {  # role kind policy
   printf '%s\n' "${a[@]}"
 }
 want() { [ "$ONLY" = all ] || [[ ",$ONLY," == *",$1,"* ]]; }
+for role in ${HUMAN//,/ }; do  # a person drives a vehicle of this host from the keyboard: needs a terminal
+  if want "$role" && [ "$INPUT" = keyboard ] && ! { [ -t 0 ] || { [ -r /dev/tty ] && : </dev/tty; }; } 2>/dev/null; then
+    echo "run_scenario.sh: --input keyboard needs a terminal (or use --input joystick)" >&2; exit 64
+  fi
+done
 RUN_TOPICS=/clock,/run/status,/run/initial_conditions,/lkv/odom,/lcv/odom,/lkv/accel,/lcv/accel,/lkv/cmd,/lcv/cmd
 AWAIT=""
 if want core && [ $RECORD = 1 ]; then
@@ -141,13 +160,22 @@ if want core; then
     -p "t_max:=$DURATION" -p "decision_dt:=$DECISION_DT" -p "vehicle_model:=$MODEL" -p "out:=$OUT" \
     -p "lkv_model:=$LKV${LKV_POLICY:+:$LKV_POLICY}" -p "lcv_model:=$LCV${LCV_POLICY:+:$LCV_POLICY}"
   start sim_clock sim_clock "${COMMON[@]}" -p "mode:=$MODE" -p "speed:=$SPEED" -p "t_max:=$DURATION" \
-    -p "hold_start_s:=$START_DELAY" -p "stats_file:=$OUT/clock_stats.json" -p "await_observers:='$AWAIT'"
+    -p "hold_start_s:=$START_DELAY" -p "stats_file:=$OUT/clock_stats.json" -p "human:='$HUMAN'" -p "await_observers:='$AWAIT'"
 fi
 for role in lkv lcv; do
   want "$role" || continue
   kind=$LKV; policy=$LKV_POLICY
   [ $role = lcv ] && { kind=$LCV; policy=$LCV_POLICY; }
   start "$role-vehicle_dynamics" vehicle_dynamics -r "__ns:=/$role" "${COMMON[@]}" -p "vehicle_model:=$MODEL"
+  if [ "$kind" = human ]; then
+    if [ "$INPUT" = keyboard ]; then  # on this terminal; its log (stderr) goes to the log file
+      STDIO=tty start "$role-teleop_keyboard" teleop_keyboard -r "__ns:=/$role" "${COMMON[@]}"
+    else
+      start "$role-teleop_joystick" teleop_joystick -r "__ns:=/$role" "${COMMON[@]}"
+      [ $JOY_PUBLISHER = 1 ] && start joy_publisher joy_publisher
+    fi
+    continue
+  fi
   mapfile -t dargs < <(driver_args "$role" "$kind" "$policy")
   start "$role-${kind}_driver" "${kind}_driver" "${dargs[@]}"
 done

@@ -19,6 +19,9 @@ EXECUTABLES = {
     "bag_player": "bag_player",
     "rerun_bridge": "rerun_bridge",
     "bag_tools": "sim_bridge.recording.cli:main",  # ROS-free, from the root project
+    "teleop_keyboard": "teleop_keyboard",
+    "teleop_joystick": "teleop_joystick",
+    "joy_publisher": "joy_publisher",
 }
 
 setup(

@@ -77,6 +77,11 @@ class ScenarioSupervisor(Node):
             self.create_subscription(AccelStamped, f"/{r}/accel", lambda m, r=r: self._on_accel(r, m), RELIABLE)
             self.create_subscription(AccelStamped, f"/{r}/cmd", lambda m, r=r: self._on_cmd(r, m), RELIABLE)
         self.create_subscription(DiagnosticArray, "/sim_clock/status", self._on_clock_status, RELIABLE)
+        # human drivers report when they fall back to the safe behaviour (and when the person is back)
+        self.driver_state: dict[str, str] = {}
+        self.driver_events: list[dict] = []
+        for r in ROLES:
+            self.create_subscription(DiagnosticArray, f"/{r}/driver_status", lambda d, r=r: self._on_driver(r, d), RELIABLE)
 
     def _on_cmd(self, role: str, m: AccelStamped) -> None:
         self.cmds[role] = Command(m.accel.linear.x, m.accel.linear.y)
@@ -106,9 +111,22 @@ class ScenarioSupervisor(Node):
                 self._status(k)
             self.k += 1
 
+    def _on_driver(self, role: str, d: DiagnosticArray) -> None:
+        state, text = status_state(d), d.status[0].message if d.status else ""
+        if self.driver_state.get(role) != f"{state}: {text}":
+            self.driver_state[role] = f"{state}: {text}"
+            self.driver_events.append({"t": step_of(d.header.stamp, self.dt_ns) * self.cfg.dt, "role": role,
+                                       "state": state, "reason": text})
+            self.get_logger().warning(f"{role.upper()} driver: {state} ({text})")
+
     def _status(self, k: int, state: str = "running", message: str = "running") -> None:
-        self.status_pub.publish(status_msg("scenario_supervisor", state, message, k, self.dt_ns,
-                                           {"seed": self.seed, "t": k * self.cfg.dt}))
+        values = {"seed": self.seed, "t": k * self.cfg.dt}
+        fallback = {r: v for r, v in self.driver_state.items() if v.startswith("fallback")}
+        for r, v in fallback.items():
+            values[f"{r}_driver"] = v
+        if fallback and state == "running":
+            message = "running; " + "; ".join(f"{r.upper()} driver {v}" for r, v in fallback.items())
+        self.status_pub.publish(status_msg("scenario_supervisor", state, message, k, self.dt_ns, values))
 
     def _on_clock_status(self, d: DiagnosticArray) -> None:
         if status_state(d) == "fault" and self.exit_code is None:
@@ -123,6 +141,8 @@ class ScenarioSupervisor(Node):
             summary = {**meta, "end_reason": reason}
         if reason == "fault":
             summary["end_reason"], summary["fault"] = "fault", message
+        if self.driver_events:
+            summary["driver_events"] = self.driver_events
         if self.out:
             Path(self.out).mkdir(parents=True, exist_ok=True)
             (Path(self.out) / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True))

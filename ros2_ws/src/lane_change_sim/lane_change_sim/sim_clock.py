@@ -76,7 +76,10 @@ class SimClock(Node):
         self.awaited = {o.strip() for o in observers.split(",") if o.strip()}
         self.create_subscription(String, "/observers/ready", self._on_observer_ready, OBSERVERS)
         # a wall-clock timer: this node owns simulation time, so it must not wait on it
-        self.create_timer(0.05, self._watchdog, clock=RclClock(clock_type=ClockType.STEADY_TIME))
+        steady = RclClock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(0.05, self._watchdog, clock=steady)
+        if self.mode == "realtime":  # tick on time, not up to a watchdog period late
+            self.create_timer(0.002, self._try_advance, clock=steady)
         self._publish()
 
     def _publish(self) -> None:
@@ -107,8 +110,8 @@ class SimClock(Node):
     def _try_advance(self) -> None:
         if self.exit_code is not None or min(self.seen.values()) < self.k:
             return
-        if self.mode == "realtime" and time.monotonic() - self.last_tick < self.dt / self.speed:
-            return
+        if self.mode == "realtime" and self.k > 0 and time.monotonic() < self.first_tick + self.k * self.dt / self.speed:
+            return  # an absolute schedule: t_k is due k dt / speed after step 0 left, so pacing does not drift
         if self.k == 0 and (self.awaited or time.monotonic() - self.started < self.hold_start):
             return
         if (self.k + 1) * self.dt > self.t_max + 1e-9:

@@ -1,0 +1,108 @@
+"""A person as a decision-maker: input (keys held, stick positions) -> (a_X, a_Y) command, with the
+safe fallback for when the person stops driving.  ROS-free: the teleop nodes feed it and publish.
+
+* Longitudinal: the input asks for a fraction u_X in [-1, 1] of the limits (brake ``ax_min`` ... throttle
+  ``ax_max``, by default the SDP policy's +-4 m/s^2); the command moves toward it at ``ramp`` m/s^3 and,
+  with no input, decays to zero (coast) at the same rate.
+* Lateral (LCV): u_Y in [-1, 1] of ``ay_max`` (1.5 m/s^2) while the person steers; with no steering
+  input a lane-keeping assist (PD on the nearest lane centre, like a production lane-keeping system)
+  holds the vehicle in its lane, so a lane change is "steer until over the line, let go".
+* Fallback: no input for ``input_timeout_s`` (0 disables), the input device gone (terminal closed,
+  joystick unplugged) or the dead-man button released: decelerate gently (``fallback_decel``) and hold
+  the lane.  :attr:`HumanDriver.fallback_reason` says why, for the run status.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .drivers import Command, Observation
+
+
+@dataclass(frozen=True)
+class HumanParams:
+    ax_min: float = -4.0  # m/s^2, the SDP policy's range (the simulator's command limits)
+    ax_max: float = 4.0
+    ay_max: float = 1.5
+    ramp: float = 8.0  # m/s^3: how fast the command follows the input (and decays without it)
+    lane_kp: float = 1.0  # 1/s^2, lane-keeping assist: a_Y = -kp (y - y_lane) - kd v_Y
+    lane_kd: float = 2.0  # 1/s (critically damped with kp = 1)
+    input_timeout_s: float = 0.0  # no input for this long -> fallback (0: never, e.g. a keyboard)
+    fallback_decel: float = 1.0  # m/s^2
+
+
+@dataclass
+class HumanInput:
+    """What the person asks for at time ``t``: fractions of the limits; None = no input on that axis."""
+
+    t: float
+    ux: float | None = None
+    uy: float | None = None
+
+
+class HumanDriver:
+    def __init__(self, role: str, params: HumanParams = HumanParams()) -> None:
+        self.role = role
+        self.p = params
+        self.reset()
+
+    def reset(self) -> None:
+        self.ax = 0.0
+        self.last_input_t: float | None = None
+        self.input: HumanInput = HumanInput(0.0)
+        self.device_lost = ""
+        self.deadman_released = False
+        self.t_prev: float | None = None
+
+    def feed(self, u: HumanInput) -> None:
+        """The person's current input (call on every key event or joystick message)."""
+        self.input = u
+        self.last_input_t = u.t
+
+    def lost(self, why: str) -> None:
+        """The input device is gone (terminal closed, joystick unplugged)."""
+        self.device_lost = why
+
+    @property
+    def fallback_reason(self) -> str:
+        return self._reason(self.t_prev if self.t_prev is not None else 0.0)
+
+    def _reason(self, t: float) -> str:
+        if self.device_lost:
+            return self.device_lost
+        if self.deadman_released:
+            return "dead-man button released"
+        if self.p.input_timeout_s > 0:
+            since = self.last_input_t if self.last_input_t is not None else 0.0
+            if t - since > self.p.input_timeout_s:
+                return f"no input for {t - since:.1f} s (limit {self.p.input_timeout_s:g} s)"
+        return ""
+
+    def lane_keeping(self, obs: Observation) -> float:
+        w = obs.lane_width
+        y_lane = w * max(0, round(obs.ego.y / w))  # the nearest lane centre (lanes at y = 0, w)
+        ay = -self.p.lane_kp * (obs.ego.y - y_lane) - self.p.lane_kd * obs.ego.vy
+        return min(max(ay, -self.p.ay_max), self.p.ay_max)
+
+    def decide(self, obs: Observation, t: float) -> Command:
+        """The command at time ``t`` (wall or simulation time, the same clock as the inputs)."""
+        dt = 0.0 if self.t_prev is None else max(0.0, t - self.t_prev)
+        self.t_prev = t
+        step = self.p.ramp * dt
+        if self._reason(t):
+            target = -self.p.fallback_decel if obs.ego.vx > 0.1 else 0.0
+            self.ax = target if self.ax <= target else max(target, self.ax - step)
+            return Command(self.ax, self.lane_keeping(obs) if self.role == "lcv" else 0.0)
+        ux = self.input.ux
+        target = 0.0 if ux is None else (ux * self.p.ax_max if ux >= 0 else -ux * self.p.ax_min)
+        self.ax += min(max(target - self.ax, -step), step)
+        self.ax = min(max(self.ax, self.p.ax_min), self.p.ax_max)
+        if self.role != "lcv":
+            return Command(self.ax)
+        uy = self.input.uy
+        ay = self.lane_keeping(obs) if uy is None else min(max(uy, -1.0), 1.0) * self.p.ay_max
+        return Command(self.ax, ay)
+
+
+def speed_kmh(vx: float, vy: float = 0.0) -> float:
+    return math.hypot(vx, vy) * 3.6

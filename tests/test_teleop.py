@@ -1,0 +1,217 @@
+"""Human drivers in the loop: teleop_keyboard in a real terminal (tmux) during a real-time run that
+completes a lane change against the SDP LKV (then replayed and used as driving data), and
+teleop_joystick fed Joy messages like a gamepad's (dead-zone, dead-man button, fallback)."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+rclpy = pytest.importorskip("rclpy", reason="ROS 2 (rclpy) is not installed: pip install -e '.[ros]'")
+from ros_helpers import SCRIPT, Listener, node_processes, ros_env  # noqa: E402
+
+W = 3.5
+
+
+class Tmux:
+    def __init__(self, env: dict[str, str], cmd: str) -> None:
+        self.sock = f"lcs-test-{os.getpid()}"
+        self.env = env
+        self.tmux("new-session", "-d", "-s", "drive", "-x", "110", "-y", "24", cmd)
+
+    def tmux(self, *args: str) -> str:
+        return subprocess.run(["tmux", "-L", self.sock, "-f", "/dev/null", *args], env=self.env, capture_output=True,
+                              text=True, timeout=20).stdout
+
+    def keys(self, key: str, seconds: float, every: float = 0.04) -> None:
+        """Hold a key: the terminal's key repeat, as presses every ``every`` s."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.tmux("send-keys", "-t", "drive", "-l", key)
+            time.sleep(every)
+
+    def screen(self) -> str:
+        return self.tmux("capture-pane", "-p", "-t", "drive")
+
+    def close(self) -> None:
+        self.tmux("kill-server")
+
+
+def _cmds(bag: Path, topic: str) -> list[tuple[float, float, float]]:
+    from policy_tools.data.bag import decode, read_bag
+
+    return [(m.log_time * 1e-9, decode(m).accel.linear.x, decode(m).accel.linear.y) for m in read_bag(bag, {topic})]
+
+
+def test_keyboard_in_a_terminal_drives_a_lane_change(tmp_path):
+    if not shutil.which("tmux"):
+        pytest.skip("tmux is not installed (apt-get install tmux)")
+    env = ros_env()
+    out = tmp_path / "human"
+    run = (f"bash {SCRIPT} --lkv sdp --lcv human --seed 1 --duration 20 --start-delay 1 --out {out}; "
+           f"echo $? > {tmp_path}/rc; stty -a > {tmp_path}/stty_after; sleep 120")
+    tm = Tmux(env, run)
+    try:
+        deadline = time.monotonic() + 60
+        while "you drive the LCV" not in tm.screen() or "run: running" not in tm.screen():
+            assert time.monotonic() < deadline, tm.screen()
+            time.sleep(0.2)
+        tm.keys("w", 1.0)  # accelerate for a second
+        screen = tm.screen()
+        tm.keys("d", 1.2)  # steer right, toward the LKV's lane: 1.8 s with the 0.6 s hold, about 2.4 m
+        time.sleep(1.5)  # over the line by now: the lane-keeping assist takes the LCV into the new lane
+        tm.keys("q", 0.05)  # stop driving: the fallback holds the lane and decelerates gently
+        deadline = time.monotonic() + 40
+        while not (tmp_path / "rc").exists():
+            assert time.monotonic() < deadline, tm.screen()
+            time.sleep(0.3)
+        time.sleep(0.3)
+        stty = (tmp_path / "stty_after").read_text()
+    finally:
+        tm.close()
+    # the screen: speed, commands, gap, run status and the help line
+    for text in ("speed", "km/h", "command a_X", "a_Y", "gap to the LKV", "run: running", "w/Up accelerate"):
+        assert text in screen, screen
+    assert (tmp_path / "rc").read_text().strip() == "0", (out / "logs" / "lcv-teleop_keyboard.log").read_text()
+    assert " icanon" in stty and " echo " in stty  # the terminal was put back
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["end_reason"] == "completed" and summary["models"]["lcv"] == "human"
+    assert summary["driver_events"][-1]["state"] == "fallback" and "quit" in summary["driver_events"][-1]["reason"]
+    cmds = _cmds(out, "/lcv/cmd")
+    assert max(ax for _, ax, _ in cmds) > 2.0  # 'w': throttle, ramping at 8 m/s^3
+    assert min(ay for _, _, ay in cmds) == pytest.approx(-1.5)  # 'd': full right
+    assert min(ax for _, ax, _ in cmds) == pytest.approx(-1.0)  # the fallback's gentle deceleration
+    from policy_tools.data.bag import decode, read_bag
+
+    statuses = [decode(m).status[0].message for m in read_bag(out, {"/run/status"})]
+    assert any("LCV driver fallback: the driver quit (q)" in s for s in statuses)
+    assert not node_processes()
+
+    # the recorded human run replays onto DDS with its stamps ...
+    listener = Listener(int(env["ROS_DOMAIN_ID"]))
+    try:
+        play = subprocess.run([str(Path(sys.executable).parent / "bag_player"), str(out), "--rate", "4", "--topics",
+                               "/lcv/odom", "/lkv/odom", "--wait-for-subscribers", "1", "--delay", "0.5"], env=env,
+                              capture_output=True, text=True, timeout=120)
+        time.sleep(0.3)
+    finally:
+        listener.close()
+    assert play.returncode == 0, play.stderr
+    recorded = sorted({m.log_time for m in read_bag(out, {"/lcv/odom"})})
+    assert sorted(set(listener.stamps["lcv"])) == recorded
+    # ... and is driving data: the person's lane change, with the SDP LKV behind, is one interaction
+    from policy_tools.cli import main
+    from policy_tools.tpm import TPM
+
+    assert main(["build-tpm", "--role", "lcv", "--bag", str(out), "--out", str(tmp_path / "tpm.npz")]) == 0
+    assert TPM.load(tmp_path / "tpm.npz").provenance["sources"][0]["interactions"] == 1
+
+
+class FakeRun:
+    """Initial conditions and both vehicles' odometry at 20 Hz (the LCV in the left lane), /joy on demand,
+    and what the teleop node answers: /lcv/cmd and /lcv/driver_status."""
+
+    def __init__(self, domain: int) -> None:
+        import threading
+
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import AccelStamped
+        from nav_msgs.msg import Odometry
+        from sensor_msgs.msg import Joy
+        from std_msgs.msg import String
+
+        from lane_change_sim.common import LATCHED, RELIABLE
+
+        os.environ["ROS_DOMAIN_ID"] = str(domain)
+        self.ctx = rclpy.context.Context()
+        rclpy.init(context=self.ctx)
+        self.node = rclpy.create_node("fake_run", context=self.ctx)
+        self.Odometry, self.Joy = Odometry, Joy
+        init = self.node.create_publisher(String, "/run/initial_conditions", LATCHED)
+        init.publish(String(data=json.dumps({"seed": 0, "condition": "nominal", "lane_width": W, "dt": 0.05,
+                                             "initial": {"x_lkv": 0.0, "v_lkv": 12.0, "x_lcv": 5.0, "v_lcv": 12.0}})))
+        self.odom = {r: self.node.create_publisher(Odometry, f"/{r}/odom", RELIABLE) for r in ("lkv", "lcv")}
+        self.joy = self.node.create_publisher(Joy, "/joy", 10)
+        self.cmds: list[tuple[float, float]] = []
+        self.status: list[str] = []
+        self.node.create_subscription(AccelStamped, "/lcv/cmd", lambda m: self.cmds.append((m.accel.linear.x, m.accel.linear.y)),
+                                      RELIABLE)
+        self.node.create_subscription(DiagnosticArray, "/lcv/driver_status",
+                                      lambda d: self.status.append(d.status[0].message), RELIABLE)
+        self.k = 0
+        self.node.create_timer(0.05, self._tick)
+        self.joy_state: tuple[list[float], list[int]] | None = None
+        self.node.create_timer(0.05, self._joy)
+        self.stop = False
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _tick(self) -> None:
+        from lane_change_sim.common import to_odometry
+        from sim_bridge.core.vehicle import VehicleState
+
+        for r, s in (("lkv", VehicleState(self.k * 0.6, 0.0, 12.0)), ("lcv", VehicleState(5 + self.k * 0.6, W, 12.0))):
+            self.odom[r].publish(to_odometry(s, self.k, 50_000_000, r))
+        self.k += 1
+
+    def _joy(self) -> None:
+        if self.joy_state is not None:
+            self.joy.publish(self.Joy(axes=self.joy_state[0], buttons=self.joy_state[1]))
+
+    def _spin(self) -> None:
+        ex = rclpy.executors.SingleThreadedExecutor(context=self.ctx)
+        ex.add_node(self.node)
+        while not self.stop:
+            ex.spin_once(timeout_sec=0.02)
+
+    def hold(self, seconds: float) -> tuple[float, float]:
+        time.sleep(seconds)
+        return self.cmds[-1]
+
+    def close(self) -> None:
+        self.stop = True
+        self.thread.join()
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.ctx)
+
+
+def test_joystick_deadzone_deadman_and_fallback():
+    env = ros_env()
+    node = subprocess.Popen([str(Path(sys.executable).parent / "teleop_joystick"), "--ros-args", "-r", "__ns:=/lcv"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    run = FakeRun(int(env["ROS_DOMAIN_ID"]))
+    try:
+        deadline = time.monotonic() + 30
+        while not run.cmds:
+            assert time.monotonic() < deadline and node.poll() is None, node.stderr.read() if node.poll() else "no cmd"
+            time.sleep(0.1)
+        # the dead-man button held (LB = 4), stick full up, steering inside the dead-zone
+        run.joy_state = ([0.05, 1.0, 0.0, 0.0], [0, 0, 0, 0, 1])
+        ax, ay = run.hold(1.0)
+        assert ax == pytest.approx(4.0) and ay == 0.0  # full throttle; no steering: the assist holds y = W
+        assert run.status[-1] == "the person drives"
+        run.joy_state = ([0.55, 0.0, 0.0, 0.0], [0, 0, 0, 0, 1])  # steer left beyond the dead-zone, let go of throttle
+        ax, ay = run.hold(0.8)
+        assert ay == pytest.approx(1.5 * (0.55 - 0.1) / 0.9) and ax == pytest.approx(0.0)  # rescaled; coasting
+        run.joy_state = ([0.0, 1.0, 0.0, 0.0], [0, 0, 0, 0, 0])  # dead-man released: full throttle ignored
+        ax, _ = run.hold(0.8)
+        assert ax == pytest.approx(-1.0) and run.status[-1] == "dead-man button released"
+        run.joy_state = ([0.0, 0.5, 0.0, 0.0], [0, 0, 0, 0, 1])
+        ax, _ = run.hold(1.0)
+        assert ax == pytest.approx((0.5 - 0.1) / 0.9 * 4.0)  # half stick, beyond the dead-zone
+        assert run.status[-1] == "the person drives"
+        run.joy_state = None  # the gamepad is unplugged: no more Joy messages
+        ax, ay = run.hold(1.5)
+        assert ax == pytest.approx(-1.0) and ay == 0.0
+        assert run.status[-1].startswith("no input for") and "limit 0.5 s" in run.status[-1]
+    finally:
+        run.close()
+        node.terminate()
+        node.wait(timeout=10)
+    assert not node_processes()
