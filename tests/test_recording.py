@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import yaml
 
-pytest.importorskip("rclpy", reason="ROS 2 (rclpy) is not installed: pip install -e '.[ros]'")
+rclpy = pytest.importorskip("rclpy", reason="ROS 2 (rclpy) is not installed: pip install -e '.[ros]'")
 from ros_helpers import SCRIPT, Listener, node_processes, ros_env, run_script  # noqa: E402
 
 DT_NS = 50_000_000
@@ -278,3 +278,52 @@ def test_web_viewer_in_headless_chromium(recorded, tmp_path):
     img = np.asarray(Image.open(png).convert("RGB"), float)
     assert img.shape[0] >= 600 and img.shape[1] >= 800
     assert img.std() > 10  # a rendered viewer, not a blank page
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_recorder_closes_the_bag_on_a_signal(tmp_path, sig):
+    """A recorder stopped by Ctrl-C or SIGTERM finishes the file: summary, index, final metadata.yaml."""
+    from mcap.reader import make_reader
+    from std_msgs.msg import String
+
+    from lane_change_sim.common import OBSERVERS
+
+    env = ros_env()
+    bag = tmp_path / "sig"
+    rec = subprocess.Popen([str(Path(sys.executable).parent / "mcap_recorder"), "--ros-args", "-p", f"out:={bag}",
+                            "-p", "required_topics:=/test/chatter"], env=env, stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True)
+    os.environ["ROS_DOMAIN_ID"] = env["ROS_DOMAIN_ID"]
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node("chatter", context=ctx)
+    pub = node.create_publisher(String, "/test/chatter", 10)
+    ready = []
+    node.create_subscription(String, "/observers/ready", lambda m: ready.append(m.data), OBSERVERS)
+    ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    try:
+        deadline = time.monotonic() + 30
+        while not ready:
+            assert time.monotonic() < deadline, "the recorder never reported ready"
+            pub.publish(String(data="hello"))
+            ex.spin_once(timeout_sec=0.1)
+        for i in range(20):
+            pub.publish(String(data=f"n{i}"))
+            ex.spin_once(timeout_sec=0.02)
+        time.sleep(0.5)
+        rec.send_signal(sig)
+        assert rec.wait(timeout=20) == 0, rec.stderr.read()
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+    with (bag / "sig_0.mcap").open("rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary() is not None  # finished, not truncated
+        data = [m.data for _, _, m in reader.iter_messages(topics=["/test/chatter"])]
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    counts = {t["topic_metadata"]["name"]: t["message_count"] for t in meta["topics_with_message_count"]}
+    assert counts["/test/chatter"] == len(data) >= 21
+    from policy_tools.data.bag import BagMessage, decode
+
+    assert decode(BagMessage("/test/chatter", "std_msgs/msg/String", 0, data[-1])).data == "n19"
