@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     dx = max(abs(summary["final"][r][f] - core["final"][r][f]) for r in ("lkv", "lcv") for f in ("x", "y", "vx", "vy"))
     m = summary["metrics"]
     print(f"run ended: {summary['end_reason']} after {summary['duration']:.2f} s; collision {summary['collision']}, "
-          f"lane change at {summary['lane_change_time']} s, min distance {m['min_distance']:.2f} m")
+          f"lane change at {summary['lane_change_time'] or float('nan'):.2f} s, min distance {m['min_distance']:.2f} m")
     print(f"networked run vs in-process core: final states differ by {dx:.1e}")
     print(f"outputs: the bag {a.out}/ (metadata.yaml, {a.out.name}_0.mcap), {a.out}/summary.json, {png}, "
           f"node logs in {a.out}/logs")
