@@ -6,6 +6,15 @@
 # Both hold the project and the default SDP policies (solved at build time, about 2 minutes), so that
 # every container starts its nodes at once.  Not built by this repository's CI (no Docker engine there).
 
+# ---- source: the project files both images install ----------------------------------------------
+FROM scratch AS source
+COPY pyproject.toml README.md /src/
+COPY policy_tools /src/policy_tools
+COPY sim_bridge /src/sim_bridge
+COPY ros2_ws/src /src/ros2_ws/src
+COPY ros2_ws/launch /src/ros2_ws/launch
+COPY docker/entrypoint.sh /entrypoint.sh
+
 # ---- pip: python:3.11-slim with ROS 2 Jazzy's rclpy and messages from PyPI --------------------------
 FROM python:3.11-slim AS pip
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 LANE_CHANGE_CACHE=/var/cache/lane_change_sim \
@@ -17,12 +26,8 @@ RUN apt-get update \
     && apt-get install -y --no-install-recommends tmux iproute2 \
     && rm -rf /var/lib/apt/lists/*
 WORKDIR /opt/lane_change_sim
-COPY pyproject.toml README.md ./
-COPY policy_tools policy_tools
-COPY sim_bridge sim_bridge
-COPY ros2_ws/src ros2_ws/src
-COPY ros2_ws/launch ros2_ws/launch
-COPY docker/entrypoint.sh /entrypoint.sh
+COPY --from=source /src ./
+COPY --from=source /entrypoint.sh /entrypoint.sh
 RUN pip install --no-cache-dir -e ".[ros]" \
     && python -c "from policy_tools.defaults import default_policy as p; p('lkv'); p('lcv')"
 ENTRYPOINT ["/entrypoint.sh"]
@@ -39,12 +44,8 @@ RUN apt-get update \
     && apt-get install -y --no-install-recommends python3-pip tmux iproute2 \
     && rm -rf /var/lib/apt/lists/*
 WORKDIR /opt/lane_change_sim
-COPY pyproject.toml README.md ./
-COPY policy_tools policy_tools
-COPY sim_bridge sim_bridge
-COPY ros2_ws/src ros2_ws/src
-COPY ros2_ws/launch ros2_ws/launch
-COPY docker/entrypoint.sh /entrypoint.sh
+COPY --from=source /src ./
+COPY --from=source /entrypoint.sh /entrypoint.sh
 # the core (policy_tools, sim_bridge) into the system Python that ROS uses; rclpy comes from /opt/ros
 RUN pip install --no-cache-dir --ignore-installed -e . \
     && python3 -c "from policy_tools.defaults import default_policy as p; p('lkv'); p('lcv')"

@@ -34,7 +34,9 @@ def test_hadolint_passes():
 
 def test_dockerfile_copies_what_exists():
     text = (DOCKER / "Dockerfile").read_text()
-    for src in re.findall(r"^COPY (\S+)", text, re.M):
+    sources = re.findall(r"^COPY (?!--from)(\S+)", text, re.M)
+    assert "policy_tools" in sources and "ros2_ws/src" in sources
+    for src in sources:
         assert (REPO / src).exists(), src
     assert re.search(r"^FROM ros:jazzy-ros-base AS ros$", text, re.M)
     assert (DOCKER / "entrypoint.sh").stat().st_mode & 0o111

@@ -21,7 +21,7 @@ from typing import Any, Iterator, NamedTuple
 
 import numpy as np
 
-from .tracks import DataError, ReadReport, VehicleTrack
+from .tracks import DataError, NumberedLanes, ReadReport, VehicleTrack
 
 log = logging.getLogger(__name__)
 
@@ -136,22 +136,13 @@ def _read_file(f: Path, topics: set[str] | None, contents: BagContents) -> list[
 # ---- bags of this simulator as driving data ------------------------------------------------------
 
 @dataclass
-class BagScene:
+class BagScene(NumberedLanes):
     """The two vehicles of one recorded run; lanes are numbered from the LKV's lane (1) leftwards."""
 
     source: str
     dt: float
     tracks: dict[str, VehicleTrack]
     lane_width: float
-
-    def adjacent(self, a: int, b: int) -> bool:
-        return a > 0 and b > 0 and abs(a - b) == 1
-
-    def same_lane(self, a: int, b: int) -> bool:
-        return a == b
-
-    def frame(self, lane: int):
-        return lambda x, y: (np.asarray(x, float), np.asarray(y, float))
 
 
 def read_bag_scene(path: str | Path) -> tuple[BagScene, ReadReport]:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .tracks import DataError, ReadReport, VehicleTrack, split_at_gaps
+from .tracks import DataError, NumberedLanes, ReadReport, VehicleTrack, split_at_gaps
 
 FT = 0.3048
 
@@ -31,21 +31,13 @@ NEEDED = ("vehicle_id", "total_frames", "global_time", "local_x", "local_y", "v_
 
 
 @dataclass
-class NgsimScene:
+class NgsimScene(NumberedLanes):
     source: str
     dt: float
     tracks: dict[str, VehicleTrack]
     layout: str
     t0_ms: float = 0.0  # Global_Time of t = 0
 
-    def adjacent(self, a: int, b: int) -> bool:
-        return a > 0 and b > 0 and abs(a - b) == 1
-
-    def same_lane(self, a: int, b: int) -> bool:
-        return a == b
-
-    def frame(self, lane: int):
-        return lambda x, y: (np.asarray(x, float), np.asarray(y, float))
 
 
 def _number(text: str) -> float:

@@ -87,6 +87,20 @@ class Scene(Protocol):
         """The road frame of ``lane``: s along its direction of travel, d to its left."""
 
 
+class NumberedLanes:
+    """Lanes numbered 1, 2, ... side by side on a straight road already in road coordinates (NGSIM's
+    lane IDs, the simulator's two lanes); 0 or less is not a lane."""
+
+    def adjacent(self, a: int, b: int) -> bool:
+        return a > 0 and b > 0 and abs(a - b) == 1
+
+    def same_lane(self, a: int, b: int) -> bool:
+        return a == b
+
+    def frame(self, lane: int) -> Projection:
+        return lambda x, y: (np.asarray(x, float), np.asarray(y, float))
+
+
 def split_at_gaps(t: np.ndarray, dt: float) -> list[slice]:
     """Contiguous pieces of a sorted time vector (a gap is more than 1.5 steps)."""
     if len(t) == 0:

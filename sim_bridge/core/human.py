@@ -13,7 +13,6 @@ safe fallback for when the person stops driving.  ROS-free: the teleop nodes fee
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 from .drivers import Command, Observation
@@ -102,7 +101,3 @@ class HumanDriver:
         uy = self.input.uy
         ay = self.lane_keeping(obs) if uy is None else min(max(uy, -1.0), 1.0) * self.p.ay_max
         return Command(self.ax, ay)
-
-
-def speed_kmh(vx: float, vy: float = 0.0) -> float:
-    return math.hypot(vx, vy) * 3.6
