@@ -315,6 +315,8 @@ def test_recorder_closes_the_bag_on_a_signal(tmp_path, sig):
         rec.send_signal(sig)
         assert rec.wait(timeout=20) == 0, rec.stderr.read()
     finally:
+        if rec.poll() is None:
+            rec.kill()
         node.destroy_node()
         rclpy.shutdown(context=ctx)
     with (bag / "sig_0.mcap").open("rb") as f:
