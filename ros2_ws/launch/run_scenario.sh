@@ -130,7 +130,7 @@ stop_all() {
   for pid in "${PIDS[@]}"; do kill -KILL "$pid" 2>/dev/null; done
   wait 2>/dev/null
 }
-trap 'stop_all; exit 130' INT TERM
+trap 'stop_all; exit 130' INT TERM HUP
 
 COMMON=(-p "dt:=$DT")
 driver_args() {  # role kind policy
