@@ -337,8 +337,11 @@ class Operator:
                  float(self.cfg.solver.get("tie_tol", 1e-9)), q, pol)
         return pol, q
 
-    def evaluate(self, policy: np.ndarray, J0: np.ndarray | None, rtol: float, maxiter: int) -> tuple[np.ndarray, int, float]:
-        """Solve (I - gamma P_pi) J = g_pi matrix-free; returns (J, BiCGSTAB iterations, relative residual)."""
+    def evaluate(self, policy: np.ndarray, J0: np.ndarray | None, rtol: float, maxiter: int,
+                 residual: bool = True) -> tuple[np.ndarray, int, float]:
+        """Solve (I - gamma P_pi) J = g_pi matrix-free; returns (J, BiCGSTAB iterations, relative residual).
+        With ``residual=False`` the true residual (one more product) is not computed: BiCGSTAB stopped at
+        ``rtol`` by its own estimate, which is returned instead."""
         n = int(np.prod(self.shape))
         gamma = self.cfg.gamma
         g = self.stage_cost(policy).ravel()
@@ -351,9 +354,9 @@ class Operator:
         count = [0]
         x0 = g / (1 - gamma) if J0 is None else J0.ravel()
         J, info = bicgstab(A, g, x0=x0, rtol=rtol, atol=0.0, maxiter=maxiter, callback=lambda _: count.__setitem__(0, count[0] + 1))
-        res = float(np.linalg.norm(mv(J) - g) / max(np.linalg.norm(g), 1e-300))
         if info < 0:
             raise RuntimeError(f"BiCGSTAB broke down (info={info})")
+        res = float(np.linalg.norm(mv(J) - g) / max(np.linalg.norm(g), 1e-300)) if residual or info else rtol
         return J.reshape(self.shape), count[0], res
 
 
@@ -371,16 +374,30 @@ def initial_policy(cfg: MDPConfig) -> np.ndarray:
 
 
 def policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool = True, max_iter: int | None = None) -> SolveResult:
-    """Solve the MDP; the report lists per-iteration policy changes, residuals and timings."""
+    """Solve the MDP; the report lists per-iteration policy changes, residuals and timings.
+
+    BLAS runs single-threaded meanwhile: BiCGSTAB's vector operations are tiny next to the compiled
+    products, and OpenBLAS threads spinning after each call slowed the parallel kernels by half.
+    """
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _policy_iteration(cfg, tpm, progress, max_iter)
+
+
+def _policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool, max_iter: int | None) -> SolveResult:
     s = cfg.solver
     max_iter = int(max_iter or s.get("max_iter", 50))
     rtol = float(s.get("eval_rtol", 1e-8))
     eval_maxiter = int(s.get("eval_maxiter", 1000))
+    # inexact policy iteration: evaluations only as accurate as the Bellman residual warrants
+    inexact = float(s.get("inexact_factor", 0.1))
     t0 = time.perf_counter()
     op = Operator(cfg, tpm)
     t_setup = time.perf_counter() - t0
     pol = initial_policy(cfg)
-    J, n_ev, res = op.evaluate(pol, None, max(rtol, 1e-3), eval_maxiter)
+    J, n_ev, res = op.evaluate(pol, None, max(rtol, float(s.get("init_eval_rtol", 0.1))), eval_maxiter, residual=False)
+    exact = False  # is J the value of pol to the full tolerance?
     iterations = []
     converged = False
     bar = tqdm(range(1, max_iter + 1), desc=f"policy iteration ({cfg.role}, {cfg.n_states:,} states)",
@@ -395,20 +412,21 @@ def policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool = True, max_iter: 
         bar.set_postfix(changes=changes, residual=f"{bellman_res:.2e}")
         te = time.perf_counter()
         if changes == 0:
-            if res <= rtol:
+            if exact:
                 converged = True
                 rec.update(eval_iterations=0, eval_residual=res, eval_s=0.0)
                 iterations.append(rec)
                 break
-            tol_k = rtol  # stable under a loose evaluation: evaluate it exactly, then check again
+            # stable under a loose evaluation: evaluate it to the full tolerance (true residual), check again
+            J, n_ev, res = op.evaluate(pol, J, rtol, eval_maxiter, residual=True)
+            exact = res <= rtol * 1.01
         else:
-            # Inexact policy iteration: while the policy still changes a lot, evaluate only as
-            # accurately as the Bellman residual warrants; the final evaluation uses the full tolerance.
             scale = float(np.max(np.abs(J))) or 1.0
-            tol_k = min(1e-2, max(rtol, 1e-2 * bellman_res / scale))
+            tol_k = min(1e-2, max(rtol, inexact * bellman_res / scale))
             pol = new_pol
             J = q  # T J, one value-iteration step ahead of J: a closer start for the new policy's value
-        J, n_ev, res = op.evaluate(pol, J, tol_k, eval_maxiter)
+            J, n_ev, res = op.evaluate(pol, J, tol_k, eval_maxiter, residual=False)
+            exact = False
         rec.update(eval_iterations=n_ev, eval_residual=res, eval_s=round(time.perf_counter() - te, 4))
         iterations.append(rec)
     bar.close()
