@@ -84,3 +84,18 @@ def test_single_run_summary_matches_the_core(tmp_path):
     assert summary["collision"] == direct["collision"] and summary["end_reason"] == direct["end_reason"]
     assert summary["final"]["lcv"]["x"] == pytest.approx(direct["final"]["lcv"]["x"], abs=1e-12)
     assert set(summary["metrics"]) >= {"min_distance", "min_ttc", "lkv_jerk_rms", "mean_distance", "dt"}
+
+
+def test_jerk_extremes_with_vehicle_dynamics(tmp_path):
+    """The comfort claim on the kinematic single-track model (actuator lag, like the paper's driving
+    simulators): SDP's jerk extremes are smaller than IDM's (LKV, against the SDP LCV) and GT's (LCV,
+    against the SDP LKV).  On the point-mass model, whose accelerations change instantly, the SDP LCV's
+    decision flips near the yield/go boundary give it a larger maximum than GT's (see the README)."""
+    out = tmp_path / "ks"
+    assert policy_tools_main(["evaluate", "--pairs", "idm/sdp,sdp/gt,sdp/sdp", "--runs", "200", "--conditions", "nominal",
+                              "--vehicle-model", "ks", "--no-figures", "--out", str(out)]) == 0
+    rows = {(r["lkv"], r["lcv"]): r for r in csv.DictReader((out / "results.csv").open())}
+    sdp, idm_lkv, gt_lcv = rows["sdp", "sdp"], rows["idm", "sdp"], rows["sdp", "gt"]
+    f = lambda r, k: float(r[k])  # noqa: E731
+    assert f(idm_lkv, "lkv_jerk_min") < f(sdp, "lkv_jerk_min") and f(sdp, "lkv_jerk_max") < f(idm_lkv, "lkv_jerk_max")
+    assert f(gt_lcv, "lcv_jerk_min") < f(sdp, "lcv_jerk_min") and f(sdp, "lcv_jerk_max") < f(gt_lcv, "lcv_jerk_max")
