@@ -125,7 +125,7 @@ class McapRecorder(Node):
                 from policy_tools.data.bag import BagMessage, decode
 
                 info = json.loads(decode(BagMessage(topic, msgtype, 0, data)).data)
-                self.bag.add_metadata(METADATA_TOPICS[topic], {k: v for k, v in info.items()})
+                self.bag.add_metadata(METADATA_TOPICS[topic], dict(info))
             except (ValueError, AttributeError) as exc:
                 self.get_logger().warning(f"{topic}: not JSON, not stored as metadata ({exc})")
         if now - self.last_flush_ns >= self.flush_period * 1e9:
