@@ -76,6 +76,7 @@ class _Topic:
     channel: int
     msgtype: str
     qos: list[dict[str, Any]]
+    type_hash: str  # RIHS01, computed once: metadata.yaml is rewritten at every flush
     count: int = 0
 
 
@@ -120,7 +121,7 @@ class BagWriter:
         qos = qos or [qos_profile()]
         ch = self._w.register_channel(topic, MessageEncoding.CDR, self._schemas[msgtype],
                                       metadata={"offered_qos_profiles": yaml.safe_dump(qos, sort_keys=False).strip()})
-        self.topics[topic] = _Topic(ch, msgtype, qos)
+        self.topics[topic] = _Topic(ch, msgtype, qos, typestore().hash_rihs01(msgtype))
 
     def write(self, topic: str, t_ns: int, data: bytes) -> None:
         tp = self.topics[topic]
@@ -153,13 +154,12 @@ class BagWriter:
         start = self.start_ns or 0
         duration = max(0, self.end_ns - start)
         count = sum(t.count for t in self.topics.values())
-        ts = typestore()
         return {
             "version": 9, "storage_identifier": "mcap", "duration": {"nanoseconds": duration},
             "starting_time": {"nanoseconds_since_epoch": start}, "message_count": count,
             "topics_with_message_count": [
                 {"topic_metadata": {"name": name, "type": t.msgtype, "serialization_format": "cdr",
-                                    "offered_qos_profiles": t.qos, "type_description_hash": ts.hash_rihs01(t.msgtype)},
+                                    "offered_qos_profiles": t.qos, "type_description_hash": t.type_hash},
                  "message_count": t.count} for name, t in self.topics.items()],
             "compression_format": "", "compression_mode": "", "relative_file_paths": [self.path.name],
             "files": [{"path": self.path.name, "starting_time": {"nanoseconds_since_epoch": start},

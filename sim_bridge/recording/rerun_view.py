@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -19,6 +20,7 @@ import numpy as np
 from sim_bridge.core.metrics import distance, footprint
 
 ROLES = ("lkv", "lcv")
+TRAIL = 600  # trajectory points shown: 30 s at dt 0.05 (a whole default 20 s run)
 COLORS = {"lkv": (66, 135, 245), "lcv": (245, 120, 66)}
 STATUS_LEVEL = {"running": "INFO", "completed": "INFO", "timeout": "WARN", "collision": "ERROR", "fault": "ERROR"}
 #: topics the view uses (the bridge subscribes to these; bag conversion reads these)
@@ -53,7 +55,8 @@ class RunView:
     rec: Any  # rerun.RecordingStream
     lane_width: float = 3.5
     road_length: float = 400.0
-    trail: dict[str, list[tuple[float, float]]] = field(default_factory=lambda: {r: [] for r in ROLES})
+    # the last TRAIL positions: every step logs the strip, so a long (human) run stays linear in size
+    trail: dict[str, deque] = field(default_factory=lambda: {r: deque(maxlen=TRAIL) for r in ROLES})
     last: dict[str, dict[str, int]] = field(default_factory=dict)  # topic -> last logged stamp
     poses: dict[str, dict[int, tuple[float, float, float]]] = field(default_factory=lambda: {r: {} for r in ROLES})
     accel: dict[str, tuple[int, float]] = field(default_factory=dict)
@@ -138,7 +141,7 @@ class RunView:
         self.rec.log(f"world/{role}/position", rr.Points2D([[x, y]], colors=color, radii=0.3,
                                                          labels=[f"{role.upper()} {vx * 3.6:.0f} km/h"]))
         self.trail[role].append((x, y))
-        self.rec.log(f"world/{role}/trajectory", rr.LineStrips2D([self.trail[role]], colors=color, radii=0.05))
+        self.rec.log(f"world/{role}/trajectory", rr.LineStrips2D([list(self.trail[role])], colors=color, radii=0.05))
         self.rec.log(f"plots/speed/{role}", rr.Scalars(vx))
         self.poses[role][t] = (x, y, yaw)
         other = self.poses["lcv" if role == "lkv" else "lkv"].get(t)
