@@ -57,8 +57,10 @@ def _cmd_solve(a: argparse.Namespace) -> int:
     pol = solve_to_policy(cfg, tpm, a.tpm, progress=not a.quiet)
     pol.save(a.out)
     rep = pol.meta["solver"]
+    n_rows = rep["n_states"] // cfg.shape[-1]
     for it in rep["iterations"]:
-        print(f"  iteration {it['iteration']:2d}: {it['policy_changes']:9d} policy changes, Bellman residual "
+        print(f"  iteration {it['iteration']:2d}: {it['policy_changes']:9d} policy changes "
+              f"({100 * it['searched_rows'] / n_rows:.0f} % of the states searched), Bellman residual "
               f"{it['bellman_residual']:.3e}, evaluation {it['eval_iterations']} BiCGSTAB iterations "
               f"(residual {it['eval_residual']:.1e})")
     print(f"wrote {a.out}: {rep['n_states']:,} states, {rep['n_actions']} actions, converged {rep['converged']} "

@@ -7,22 +7,26 @@ The Bellman backup of state s under action a is::
 with s' from eq. (5) and J(s') read off the grid by multilinear interpolation.  Eq. (5) moves each
 coordinate by itself plus one input, so the interpolation factors per axis: X' needs (X, vX), Y' needs
 (Y, vY), vX' needs (vX, own a_X, opponent a_X), vY' needs (vY, a_Y), v_int' needs (v_int, own a_X).
-Those 1-D tables are computed once (``Transitions``); the compiled kernels then visit only the corners
-with non-zero weight and the outcomes with non-zero probability, without storing any matrix.
+Those 1-D tables are computed once (``Transitions``); the compiled kernels then visit only the outcomes
+with non-zero probability, without storing any matrix.
 
-Policy iteration alternates an exact policy evaluation, a matrix-free BiCGSTAB solve of
-(I - gamma P_pi) J = g_pi warm-started from the previous J, with a greedy improvement that keeps the
-current action unless another is better by more than a relative ``tie_tol`` (so ties cannot cycle).
+Policy iteration alternates a policy evaluation, a matrix-free BiCGSTAB solve of
+(I - gamma P_pi) J = g_pi warm-started from the previous J and only as tight as the Bellman residual
+warrants (inexact policy iteration; the final one to ``eval_rtol``), with a greedy improvement that keeps
+the current action unless another is better by more than a relative ``tie_tol`` (so ties cannot cycle).
+Improvements skip the states whose action provably cannot change (action elimination: a bound on how
+far each Q(s, a) moved since the state was last searched, from the change of J near it).
 """
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import numba as nb
 import numpy as np
-from scipy.sparse.linalg import LinearOperator, bicgstab
+from scipy.linalg.blas import daxpy, ddot, dnrm2, dscal
+from scipy.ndimage import maximum_filter
 from tqdm import tqdm
 
 from .grid import linear_weights
@@ -66,6 +70,13 @@ def check_compatible(cfg: MDPConfig, tpm: TPM) -> None:
         )
 
 
+def _on_node(i0: np.ndarray, w1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weights (i0, 1) of a query on an axis' last node as (i0 + 1, 0): the kernels then read one node
+    instead of two (at the top clamp, which many transitions hit)."""
+    top = w1 == 1.0
+    return i0 + top, np.where(top, 0.0, w1)
+
+
 def build_transitions(cfg: MDPConfig, tpm: TPM) -> Transitions:
     check_compatible(cfg, tpm)
     ax_x, ax_y, ax_v, ax_vy, ax_i = cfg.state_axes
@@ -83,11 +94,11 @@ def build_transitions(cfg: MDPConfig, tpm: TPM) -> Transitions:
         V1 = next_state(z, z, v[:, None, None], z, z, own_ax[None, :, None], z, opp_ax[None, None, :], z, dt)[2]
         VY1 = next_state(z, z, z, vy[:, None], z, z, own_ay[None, :], z, z, dt)[3]
     I1 = next_state(z, z, z, z, vi[:, None], z, z, z, own_ax[None, :], dt)[4]
-    ix0, wx1, _ = linear_weights(ax_x, X1)
-    iy0, wy1, _ = linear_weights(ax_y, Y1)
-    kv0, wv1, _ = linear_weights(ax_v, V1)
-    lv0, wl1, _ = linear_weights(ax_vy, VY1)
-    im0, wi1, _ = linear_weights(ax_i, I1)
+    ix0, wx1 = _on_node(*linear_weights(ax_x, X1)[:2])
+    iy0, wy1 = _on_node(*linear_weights(ax_y, Y1)[:2])
+    kv0, wv1 = _on_node(*linear_weights(ax_v, V1)[:2])
+    lv0, wl1 = _on_node(*linear_weights(ax_vy, VY1)[:2])
+    im0, wi1, _ = linear_weights(ax_i, I1)  # v_int keeps i0 <= n - 2: the kernels read i0 + 1 unweighted
     n_ay = cfg.ay.n
     n_act = cfg.ax.n * n_ay
     act = np.arange(n_act)
@@ -131,141 +142,196 @@ def _interp_vint(V, im0, wi1, out):
 
 
 @nb.njit(inline="always")
-def _xy_corners(T_ix0, T_wx1, T_iy0, T_wy1, i, j, k, l, xi, yj, wc):
-    """Fill the (at most 4) X'/Y' corners with non-zero weight; returns how many."""
-    nc = 0
-    for ci in range(2):
-        wi = T_wx1[i, k] if ci else 1.0 - T_wx1[i, k]
-        if wi == 0.0:
-            continue
-        for cj in range(2):
-            wj = T_wy1[j, l] if cj else 1.0 - T_wy1[j, l]
-            if wj == 0.0:
-                continue
-            xi[nc] = T_ix0[i, k] + ci
-            yj[nc] = T_iy0[j, l] + cj
-            wc[nc] = wi * wj
-            nc += 1
-    return nc
-
-
-@nb.njit(parallel=True, cache=True, fastmath=True)
-def _improve(VI, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, act_ax, act_ay, w_ax, w_ay,
-             sup_n, sup_w, sup_p, g_state, g_act, gamma, policy, tie_tol, out_v, out_pol):
-    """Greedy backup: out_v = min_a Q(s, a) and out_pol = its action; ties (within a relative
-    ``tie_tol``) keep the current ``policy``, so policy iteration cannot cycle between equal actions.
-
-    The innermost loop runs over v_int (the last, contiguous axis) for one action at a time, so it
-    vectorises.
-    """
-    NX, NY, NV, NVY, NI = policy.shape
-    n_act = act_ax.shape[0]
-    for i in nb.prange(NX):
-        acc = np.empty(NI)
-        best = np.empty(NI)
-        best_a = np.empty(NI, np.int32)
-        cur_q = np.empty(NI)
-        xi = np.empty(4, np.int64)
-        yj = np.empty(4, np.int64)
-        wc = np.empty(4)
-        for j in range(NY):
-            for k in range(NV):
-                ns = sup_n[i, j, k]
-                for l in range(NVY):
-                    nc = _xy_corners(T_ix0, T_wx1, T_iy0, T_wy1, i, j, k, l, xi, yj, wc)
-                    pol = policy[i, j, k, l]
-                    for m in range(NI):
-                        best[m] = np.inf
-                    for a in range(n_act):
-                        axi = act_ax[a]
-                        ayi = act_ay[a]
-                        for m in range(NI):
-                            acc[m] = 0.0
-                        for t in range(ns):
-                            w = sup_w[i, j, k, t]
-                            p = sup_p[i, j, k, t]
-                            k0 = T_kv0[k, axi, w_ax[w]]
-                            fk = T_wv1[k, axi, w_ax[w]]
-                            yi = ayi if vy_own else w_ay[w]
-                            l0 = T_lv0[l, yi]
-                            fl = T_wl1[l, yi]
-                            for ck in range(2):
-                                wk = fk if ck else 1.0 - fk
-                                if wk == 0.0:
-                                    continue
-                                for cl in range(2):
-                                    wl = fl if cl else 1.0 - fl
-                                    if wl == 0.0:
-                                        continue
-                                    pw = p * wk * wl
-                                    for c in range(nc):
-                                        coef = pw * wc[c]
-                                        row = VI[axi, xi[c], yj[c], k0 + ck, l0 + cl]
-                                        for m in range(NI):
-                                            acc[m] += coef * row[m]
-                        for m in range(NI):
-                            q = g_state[i, j, m] + g_act[a] + gamma * acc[m]
-                            if a == pol[m]:
-                                cur_q[m] = q
-                            if q < best[m]:
-                                best[m] = q
-                                best_a[m] = a
-                    for m in range(NI):
-                        if best[m] < cur_q[m] - tie_tol * (abs(cur_q[m]) + 1.0):
-                            out_v[i, j, k, l, m] = best[m]
-                            out_pol[i, j, k, l, m] = best_a[m]
-                        else:
-                            out_v[i, j, k, l, m] = cur_q[m]
-                            out_pol[i, j, k, l, m] = pol[m]
+def _xy_corners(T_ix0, T_wx1, T_iy0, T_wy1, i, j, k, l, sx, sy, off, wc):
+    """The four X'/Y' corners of state row (i, j, k, l): flat offsets (strides ``sx``, ``sy``) and
+    weights.  A corner of zero weight points at a valid node, so kernels can sum all four unbranched."""
+    x0 = T_ix0[i, k]
+    fx = T_wx1[i, k]
+    x1 = x0 + 1 if fx != 0.0 else x0
+    y0 = T_iy0[j, l]
+    fy = T_wy1[j, l]
+    y1 = y0 + 1 if fy != 0.0 else y0
+    off[0] = x0 * sx + y0 * sy
+    off[1] = x1 * sx + y0 * sy
+    off[2] = x0 * sx + y1 * sy
+    off[3] = x1 * sx + y1 * sy
+    wc[0] = (1.0 - fx) * (1.0 - fy)
+    wc[1] = fx * (1.0 - fy)
+    wc[2] = (1.0 - fx) * fy
+    wc[3] = fx * fy
 
 
 @nb.njit(inline="always")
-def _vx_interp(flat, idx, fk, sk):
-    """Linear interpolation along vX' between flat[idx] and the next vX node (sk further on)."""
-    v = flat[idx]
+def _vm_interp(flat, idx, fm, one, fk, sk):
+    """J at a next state's (vX', v_int') from node ``idx``: linear along v_int (the next element,
+    ``one`` further on, weight fm) and along vX' (sk further on, weight fk)."""
+    v = flat[idx] + fm * (flat[idx + one] - flat[idx])
     if fk != 0.0:
-        v = (1.0 - fk) * v + fk * flat[idx + sk]
+        v2 = flat[idx + sk] + fm * (flat[idx + sk + one] - flat[idx + sk])
+        v += fk * (v2 - v)
     return v
 
 
 @nb.njit(parallel=True, cache=True, fastmath=True)
-def _expect(VI, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, act_ax, act_ay, w_ax, w_ay,
-            sup_n, sup_w, sup_p, policy, out_v):
-    """Policy evaluation's backup: out_v = P_pi J, the expected (interpolated) J of the next state.
+def _improve(VI, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, act_ax, act_ay, w_ax, w_ay,
+             sup_n, sup_w, sup_p, g_state, g_act, gamma, policy, tie_tol, rows, out_v, out_pol, out_gap):
+    """Greedy backup of the state rows selected by ``rows`` (an (X, Y, vX, vY) mask): out_pol = the
+    best action, out_v = its Q(s, a) and out_gap = how much worse the next best action is.  Ties
+    (within a relative ``tie_tol``) keep the current ``policy``, so policy iteration cannot cycle
+    between equal actions.
 
-    Each state may use another action, so the innermost loop over v_int gathers: the per-state
-    offsets into VI (own action, vX' node) are computed once per row and outcome.
+    Actions are visited in index order, own a_X outer and a_Y inner.  The innermost loops run along
+    contiguous memory and sum the four X'/Y' corners at once: along v_int for the LKV (whose vY' moves
+    with the opponent's outcome), along (vY', v_int) for the LCV, whose own a_Y only picks which vY'
+    rows of that sum it reads.
+    """
+    NX, NY, NV, NVY, NI = policy.shape
+    n_act = act_ax.shape[0]
+    n_ax = VI.shape[0]
+    n_ay = n_act // n_ax
+    sk = NVY * NI
+    sy = NV * sk
+    sx = NY * sy
+    plane = NX * sx
+    for i in nb.prange(NX):
+        flat = VI.reshape(-1)
+        acc = np.empty(NVY * NI)
+        best = np.empty(NI)
+        best2 = np.empty(NI)
+        best_a = np.empty(NI, np.int32)
+        cur_q = np.empty(NI)
+        off = np.empty(4, np.int64)
+        wc = np.empty(4)
+        for r in range(NY * NV * NVY):
+            l = r % NVY
+            k = (r // NVY) % NV
+            j = r // (NVY * NV)
+            if not rows[i, j, k, l]:
+                continue
+            ns = sup_n[i, j, k]
+            _xy_corners(T_ix0, T_wx1, T_iy0, T_wy1, i, j, k, l, sx, sy, off, wc)
+            pol = policy[i, j, k, l]
+            for m in range(NI):
+                best[m] = np.inf
+                best2[m] = np.inf
+            # vY' rows the sums need: all of the LCV's a_Y choices, or the LKV's single row
+            lmin = NVY
+            lmax = 0
+            for yi in range(n_ay if vy_own else 1):
+                l0 = T_lv0[l, yi] if vy_own else 0
+                lmin = min(lmin, l0)
+                lmax = max(lmax, l0 + 1 if T_wl1[l, yi] != 0.0 else l0)
+            run = (lmax - lmin + 1) * NI if vy_own else NI
+            for axi in range(n_ax):
+                for q in range(run):
+                    acc[q] = 0.0
+                for t in range(ns):
+                    w = sup_w[i, j, k, t]
+                    p = sup_p[i, j, k, t]
+                    k0 = T_kv0[k, axi, w_ax[w]]
+                    fk = T_wv1[k, axi, w_ax[w]]
+                    for ck in range(2):
+                        wk = fk if ck else 1.0 - fk
+                        if wk == 0.0:
+                            continue
+                        if vy_own:
+                            pw = p * wk
+                            base = axi * plane + (k0 + ck) * sk + lmin * NI
+                            o0, o1, o2, o3 = base + off[0], base + off[1], base + off[2], base + off[3]
+                            w0, w1, w2, w3 = pw * wc[0], pw * wc[1], pw * wc[2], pw * wc[3]
+                            r0, r1, r2, r3 = flat[o0:o0 + run], flat[o1:o1 + run], flat[o2:o2 + run], flat[o3:o3 + run]
+                            for q in range(run):
+                                acc[q] += w0 * r0[q] + w1 * r1[q] + w2 * r2[q] + w3 * r3[q]
+                            continue
+                        l0 = T_lv0[l, w_ay[w]]
+                        fl = T_wl1[l, w_ay[w]]
+                        for cl in range(2):
+                            wl = fl if cl else 1.0 - fl
+                            if wl == 0.0:
+                                continue
+                            pw = p * wk * wl
+                            base = axi * plane + (k0 + ck) * sk + (l0 + cl) * NI
+                            o0, o1, o2, o3 = base + off[0], base + off[1], base + off[2], base + off[3]
+                            w0, w1, w2, w3 = pw * wc[0], pw * wc[1], pw * wc[2], pw * wc[3]
+                            r0, r1, r2, r3 = flat[o0:o0 + NI], flat[o1:o1 + NI], flat[o2:o2 + NI], flat[o3:o3 + NI]
+                            for m in range(NI):
+                                acc[m] += w0 * r0[m] + w1 * r1[m] + w2 * r2[m] + w3 * r3[m]
+                for ayi in range(n_ay):
+                    a = axi * n_ay + ayi
+                    row0 = (T_lv0[l, ayi] - lmin) * NI if vy_own else 0
+                    fl = T_wl1[l, ayi] if vy_own else 0.0
+                    for m in range(NI):
+                        v = acc[row0 + m]
+                        if fl != 0.0:
+                            v = (1.0 - fl) * v + fl * acc[row0 + NI + m]
+                        qv = g_state[i, j, m] + g_act[a] + gamma * v
+                        if a == pol[m]:
+                            cur_q[m] = qv
+                        if qv < best[m]:
+                            best2[m] = best[m]
+                            best[m] = qv
+                            best_a[m] = a
+                        elif qv < best2[m]:
+                            best2[m] = qv
+            for m in range(NI):
+                if best[m] < cur_q[m] - tie_tol * (abs(cur_q[m]) + 1.0):
+                    c, qc = best_a[m], best[m]
+                else:
+                    c, qc = pol[m], cur_q[m]
+                out_v[i, j, k, l, m] = qc
+                out_pol[i, j, k, l, m] = c
+                out_gap[i, j, k, l, m] = (best2[m] if c == best_a[m] else best[m]) - qc
+
+
+@nb.njit(parallel=True, cache=True, fastmath=True)
+def _expect(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, act_ax, act_ay, w_ax, w_ay,
+            sup_n, sup_w, sup_p, T_im0, T_wi1, policy, c_self, c_next, out_v):
+    """Policy evaluation's backup: out_v = c_self J + c_next P_pi J, with P_pi J the expected
+    (interpolated) J of the next state; (1, -gamma) gives BiCGSTAB's product (I - gamma P_pi) J.
+
+    Each state may use another action, so the innermost loop over v_int gathers straight from J: the
+    per-state offsets (own action's vX' and v_int' nodes) are computed once per row, and each
+    gathered offset reads all four X'/Y' corners.
     """
     NX, NY, NV, NVY, NI = policy.shape
     n_wax = T_kv0.shape[2]
     sk = NVY * NI
+    sy = NV * sk
+    sx = NY * sy
+    u = np.uint64  # unsigned offsets: indexing skips the negative-index check, which blocks the gathers' speed
+    sku = u(sk)
+    one = u(1 if NI > 1 else 0)
     for i in nb.prange(NX):
-        xi = np.empty(4, np.int64)
-        yj = np.empty(4, np.int64)
+        off = np.empty(4, np.int64)
         wc = np.empty(4)
-        base = np.empty(NI, np.int64)
-        koff = np.empty((n_wax, NI), np.int64)
+        idx = np.empty((n_wax, NI), np.uint64)
         kfr = np.empty((n_wax, NI))
+        frac = np.empty(n_wax, np.bool_)
         acc = np.empty(NI)
+        mf = np.empty(NI)
         ayi_m = np.empty(NI, np.int64)
-        flat = VI.reshape(-1)
+        flat = J.reshape(-1)
         for j in range(NY):
             for k in range(NV):
                 ns = sup_n[i, j, k]
                 for l in range(NVY):
-                    nc = _xy_corners(T_ix0, T_wx1, T_iy0, T_wy1, i, j, k, l, xi, yj, wc)
+                    _xy_corners(T_ix0, T_wx1, T_iy0, T_wy1, i, j, k, l, sx, sy, off, wc)
                     uniform_ay = True
+                    for wx in range(n_wax):
+                        frac[wx] = False
                     for m in range(NI):
                         a = policy[i, j, k, l, m]
                         axi = act_ax[a]
                         ayi_m[m] = act_ay[a]
                         if ayi_m[m] != ayi_m[0]:
                             uniform_ay = False
-                        base[m] = axi * (NX * NY * NV * sk) + m
                         for wx in range(n_wax):
-                            koff[wx, m] = T_kv0[k, axi, wx] * sk
+                            idx[wx, m] = T_kv0[k, axi, wx] * sk + T_im0[m, axi]
                             kfr[wx, m] = T_wv1[k, axi, wx]
+                            if kfr[wx, m] != 0.0:
+                                frac[wx] = True
                         acc[m] = 0.0
+                        mf[m] = T_wi1[m, axi]
                     for t in range(ns):
                         w = sup_w[i, j, k, t]
                         p = sup_p[i, j, k, t]
@@ -280,10 +346,13 @@ def _expect(VI, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, 
                                     wl = fl if cl else 1.0 - fl
                                     if wl == 0.0:
                                         continue
-                                    for c in range(nc):
-                                        off = (xi[c] * NY + yj[c]) * NV * sk + (l0 + cl) * NI
-                                        v = _vx_interp(flat, base[m] + off + koff[wx, m], kfr[wx, m], sk)
-                                        acc[m] += p * wl * wc[c] * v
+                                    b = idx[wx, m] + u((l0 + cl) * NI)
+                                    f = kfr[wx, m]
+                                    fm = mf[m]
+                                    acc[m] += p * wl * (wc[0] * _vm_interp(flat, b + u(off[0]), fm, one, f, sku)
+                                                        + wc[1] * _vm_interp(flat, b + u(off[1]), fm, one, f, sku)
+                                                        + wc[2] * _vm_interp(flat, b + u(off[2]), fm, one, f, sku)
+                                                        + wc[3] * _vm_interp(flat, b + u(off[3]), fm, one, f, sku))
                             continue
                         yi = ayi_m[0] if vy_own else w_ay[w]
                         l0 = T_lv0[l, yi]
@@ -292,13 +361,26 @@ def _expect(VI, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, 
                             wl = fl if cl else 1.0 - fl
                             if wl == 0.0:
                                 continue
-                            for c in range(nc):
-                                coef = p * wl * wc[c]
-                                off = (xi[c] * NY + yj[c]) * NV * sk + (l0 + cl) * NI
+                            pw = p * wl
+                            lo = (l0 + cl) * NI
+                            o0, o1, o2, o3 = u(lo + off[0]), u(lo + off[1]), u(lo + off[2]), u(lo + off[3])
+                            w0, w1, w2, w3 = pw * wc[0], pw * wc[1], pw * wc[2], pw * wc[3]
+                            if frac[wx]:
                                 for m in range(NI):
-                                    acc[m] += coef * _vx_interp(flat, base[m] + off + koff[wx, m], kfr[wx, m], sk)
+                                    b = idx[wx, m]
+                                    f = kfr[wx, m]
+                                    fm = mf[m]
+                                    acc[m] += (w0 * _vm_interp(flat, b + o0, fm, one, f, sku) + w1 * _vm_interp(flat, b + o1, fm, one, f, sku)
+                                               + w2 * _vm_interp(flat, b + o2, fm, one, f, sku) + w3 * _vm_interp(flat, b + o3, fm, one, f, sku))
+                            else:
+                                for m in range(NI):  # _vm_interp with fk = 0, written out
+                                    b = idx[wx, m]
+                                    fm = mf[m]
+                                    v0, v1, v2, v3 = flat[b + o0], flat[b + o1], flat[b + o2], flat[b + o3]
+                                    acc[m] += (w0 * (v0 + fm * (flat[b + o0 + one] - v0)) + w1 * (v1 + fm * (flat[b + o1 + one] - v1))
+                                               + w2 * (v2 + fm * (flat[b + o2 + one] - v2)) + w3 * (v3 + fm * (flat[b + o3 + one] - v3)))
                     for m in range(NI):
-                        out_v[i, j, k, l, m] = acc[m]
+                        out_v[i, j, k, l, m] = c_self * J[i, j, k, l, m] + c_next * acc[m]
 
 
 class Operator:
@@ -309,6 +391,7 @@ class Operator:
         self.T = build_transitions(cfg, tpm)
         self.shape = cfg.shape
         self._VI = np.empty((cfg.ax.n,) + self.shape)
+        self._work: np.ndarray | None = None
 
     def _tables(self) -> tuple:
         T = self.T
@@ -317,10 +400,27 @@ class Operator:
 
     def expected_next(self, J: np.ndarray, policy: np.ndarray) -> np.ndarray:
         """(P_pi J)(s): expected J of the next state under ``policy``."""
-        _interp_vint(J, self.T.im0, self.T.wi1, self._VI)
         out = np.empty(self.shape)
-        _expect(self._VI, *self._tables(), policy, out)
+        self._product(J, policy, 0.0, 1.0, out)
         return out
+
+    def _product(self, J: np.ndarray, policy: np.ndarray, c_self: float, c_next: float, out: np.ndarray) -> None:
+        """out = c_self J + c_next P_pi J, in place."""
+        _expect(J, *self._tables(), self.T.im0, self.T.wi1, policy, c_self, c_next, out)
+
+    def local_max(self, d: np.ndarray) -> np.ndarray:
+        """An upper bound, per state, of ``d`` over every next-state node any action and outcome can
+        reach from it: a moving maximum over the reach window of each axis (whole axes where that
+        window spans most of the axis, which is cheaper)."""
+        T = self.T
+        size = []
+        for axis, (i0, w1) in enumerate(((T.ix0, T.wx1), (T.iy0, T.wy1), (T.kv0, T.wv1), (T.lv0, T.wl1), (T.im0, T.wi1))):
+            here = np.arange(i0.shape[0]).reshape((-1,) + (1,) * (i0.ndim - 1))
+            half = max(int((here - i0).max()), int((i0 + (w1 != 0) - here).max()), 0)
+            if 4 * half >= d.shape[axis]:
+                d = d.max(axis=axis, keepdims=True)
+            size.append(min(2 * half + 1, d.shape[axis]))
+        return np.broadcast_to(maximum_filter(d, size=tuple(size), mode="nearest"), self.shape)
 
     def stage_cost(self, policy: np.ndarray) -> np.ndarray:
         """g(s, pi(s)) on the grid."""
@@ -328,36 +428,100 @@ class Operator:
         g = T.g_state[:, :, None, None, :] + np.zeros(self.shape)
         return g + T.g_act[policy]
 
-    def improve(self, J: np.ndarray, policy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Greedy policy for J (eq. 9/14) and min_a Q(s, a)."""
+    def improve(self, J: np.ndarray, policy: np.ndarray,
+                rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Greedy policy for J (eq. 9/14), min_a Q(s, a) and each state's gap to its next best action.
+
+        ``rows`` (a boolean (X, Y, vX, vY) mask) limits the search to those state rows (when they are
+        fewer than half); the others keep their action, with Q(s, pi(s)) from one product and a gap of
+        +inf.
+        """
         _interp_vint(J, self.T.im0, self.T.wi1, self._VI)
-        q = np.empty(self.shape)
-        pol = np.empty(self.shape, np.int32)
+        pol = policy.copy()
+        gap = np.full(self.shape, np.inf)
+        q = np.full(self.shape, np.nan)  # touched here: kernels writing fresh pages run markedly slower
+        if rows is None or 2 * np.count_nonzero(rows) > rows.size:  # most rows: skip the extra product
+            rows = np.ones(self.shape[:-1], np.bool_)
+        else:
+            _expect(J, *self._tables(), self.T.im0, self.T.wi1, policy, 0.0, self.cfg.gamma, q)
+            q += self.stage_cost(policy)
         _improve(self._VI, *self._tables(), self.T.g_state, self.T.g_act, self.cfg.gamma, policy,
-                 float(self.cfg.solver.get("tie_tol", 1e-9)), q, pol)
-        return pol, q
+                 float(self.cfg.solver.get("tie_tol", 1e-9)), rows, q, pol, gap)
+        return pol, q, gap
 
     def evaluate(self, policy: np.ndarray, J0: np.ndarray | None, rtol: float, maxiter: int,
                  residual: bool = True) -> tuple[np.ndarray, int, float]:
         """Solve (I - gamma P_pi) J = g_pi matrix-free; returns (J, BiCGSTAB iterations, relative residual).
-        With ``residual=False`` the true residual (one more product) is not computed: BiCGSTAB stopped at
-        ``rtol`` by its own estimate, which is returned instead."""
-        n = int(np.prod(self.shape))
+        With ``residual=False`` the true residual (one more product) is not computed and BiCGSTAB's own
+        estimate is returned instead."""
         gamma = self.cfg.gamma
-        g = self.stage_cost(policy).ravel()
+        g = self.stage_cost(policy)
 
-        def mv(x: np.ndarray) -> np.ndarray:
-            Jx = np.ascontiguousarray(x.reshape(self.shape))
-            return x - gamma * self.expected_next(Jx, policy).ravel()
+        def apply(x: np.ndarray, out: np.ndarray) -> None:
+            self._product(x.reshape(self.shape), policy, 1.0, -gamma, out.reshape(self.shape))
 
-        A = LinearOperator((n, n), matvec=mv, dtype=float)
-        count = [0]
-        x0 = g / (1 - gamma) if J0 is None else J0.ravel()
-        J, info = bicgstab(A, g, x0=x0, rtol=rtol, atol=0.0, maxiter=maxiter, callback=lambda _: count.__setitem__(0, count[0] + 1))
-        if info < 0:
-            raise RuntimeError(f"BiCGSTAB broke down (info={info})")
-        res = float(np.linalg.norm(mv(J) - g) / max(np.linalg.norm(g), 1e-300)) if residual or info else rtol
-        return J.reshape(self.shape), count[0], res
+        x = g / (1 - gamma) if J0 is None else J0.copy()
+        if self._work is None:  # kept between solves: kernels writing fresh pages run markedly slower
+            self._work = np.empty((5, g.size))
+        iters, res = bicgstab(apply, g.ravel(), x.ravel(), rtol, maxiter, self._work)
+        if residual:
+            r = self._work[0].reshape(self.shape)
+            self._product(x, policy, 1.0, -gamma, r)
+            res = float(np.linalg.norm(r - g) / max(np.linalg.norm(g), 1e-300))
+        return x, iters, res
+
+
+def bicgstab(apply: Callable[[np.ndarray, np.ndarray], None], b: np.ndarray, x: np.ndarray, rtol: float,
+             maxiter: int, work: np.ndarray | None = None) -> tuple[int, float]:
+    """Unpreconditioned BiCGSTAB (van der Vorst 1992) for A x = b, updating ``x`` in place.
+
+    ``apply(y, out)`` writes A y into ``out``.  The five work vectors (rows of ``work``, allocated if
+    not given) are updated in place with BLAS, so an iteration costs its two products and a few passes
+    over memory.  Stops when the recursive residual is below ``rtol * |b|``; returns (iterations, that
+    relative residual).
+    """
+    if not (x.flags.c_contiguous and x.dtype == np.float64 and x.ndim == 1):
+        raise ValueError("bicgstab updates x in place: it must be a contiguous 1-D float64 array")
+    bnorm = float(dnrm2(b)) or 1e-300
+    r, rt, p, v, t = np.empty((5, b.size)) if work is None else work
+    apply(x, v)
+    r[:] = b
+    daxpy(v, r, a=-1.0)  # r = b - A x
+    res = float(dnrm2(r)) / bnorm
+    if res <= rtol:
+        return 0, res
+    rt[:] = r
+    p[:] = r
+    rho = float(ddot(rt, r))
+    for it in range(1, maxiter + 1):
+        apply(p, v)
+        rtv = float(ddot(rt, v))
+        if rho == 0.0 or rtv == 0.0:
+            raise RuntimeError(f"BiCGSTAB broke down at iteration {it} (rho={rho:.3g}, rt.v={rtv:.3g})")
+        alpha = rho / rtv
+        daxpy(v, r, a=-alpha)  # r is now s = r - alpha v
+        res = float(dnrm2(r)) / bnorm
+        if res <= rtol:
+            daxpy(p, x, a=alpha)
+            return it, res
+        apply(r, t)
+        tt = float(ddot(t, t))
+        omega = float(ddot(t, r)) / tt if tt else 0.0
+        if omega == 0.0:
+            raise RuntimeError(f"BiCGSTAB broke down at iteration {it} (omega = 0)")
+        daxpy(p, x, a=alpha)
+        daxpy(r, x, a=omega)
+        daxpy(t, r, a=-omega)
+        res = float(dnrm2(r)) / bnorm
+        if res <= rtol or it == maxiter:
+            return it, res
+        rho_new = float(ddot(rt, r))
+        beta = (rho_new / rho) * (alpha / omega)
+        rho = rho_new
+        daxpy(v, p, a=-omega)  # p = r + beta (p - omega v)
+        dscal(beta, p)
+        daxpy(r, p)
+    return maxiter, res
 
 
 @dataclass
@@ -398,19 +562,28 @@ def _policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool, max_iter: int | 
     pol = initial_policy(cfg)
     J, n_ev, res = op.evaluate(pol, None, max(rtol, float(s.get("init_eval_rtol", 0.1))), eval_maxiter, residual=False)
     exact = False  # is J the value of pol to the full tolerance?
+    # Action elimination: every Q(s, a) moves by at most gamma |dJ|_inf when J moves by dJ, so a state
+    # whose next best action is worse by more than 2 gamma (sum of |dJ|_inf since its last search)
+    # cannot change its action; only rows holding other states are searched again.
+    slack = None
+    n_rows = int(np.prod(cfg.shape[:-1]))
     iterations = []
     converged = False
     bar = tqdm(range(1, max_iter + 1), desc=f"policy iteration ({cfg.role}, {cfg.n_states:,} states)",
                disable=not progress, unit="it", leave=False)
     for it in bar:
         ti = time.perf_counter()
-        new_pol, q = op.improve(J, pol)
+        rows = None if slack is None else (slack <= 0.0).any(axis=-1)
+        new_pol, q, gap = op.improve(J, pol, rows)
+        slack = gap if rows is None else np.where(rows[..., None], gap, slack)
         changes = int(np.count_nonzero(new_pol != pol))
         bellman_res = float(np.max(np.abs(J - q)))
         rec = {"iteration": it, "policy_changes": changes, "bellman_residual": bellman_res,
+               "searched_rows": n_rows if rows is None else int(np.count_nonzero(rows)),
                "improve_s": round(time.perf_counter() - ti, 4)}
         bar.set_postfix(changes=changes, residual=f"{bellman_res:.2e}")
         te = time.perf_counter()
+        J_prev = J
         if changes == 0:
             if exact:
                 converged = True
@@ -420,6 +593,11 @@ def _policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool, max_iter: int | 
             # stable under a loose evaluation: evaluate it to the full tolerance (true residual), check again
             J, n_ev, res = op.evaluate(pol, J, rtol, eval_maxiter, residual=True)
             exact = res <= rtol * 1.01
+            if exact and n_ev == 0:  # J did not move: this improvement already was the check
+                converged = True
+                rec.update(eval_iterations=0, eval_residual=res, eval_s=round(time.perf_counter() - te, 4))
+                iterations.append(rec)
+                break
         else:
             scale = float(np.max(np.abs(J))) or 1.0
             tol_k = min(1e-2, max(rtol, inexact * bellman_res / scale))
@@ -427,6 +605,7 @@ def _policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool, max_iter: int | 
             J = q  # T J, one value-iteration step ahead of J: a closer start for the new policy's value
             J, n_ev, res = op.evaluate(pol, J, tol_k, eval_maxiter, residual=False)
             exact = False
+        slack -= 2.0 * cfg.gamma * op.local_max(np.abs(J - J_prev)) + 1e-12 * (float(np.max(np.abs(J))) + 1.0)
         rec.update(eval_iterations=n_ev, eval_residual=res, eval_s=round(time.perf_counter() - te, 4))
         iterations.append(rec)
     bar.close()

@@ -83,7 +83,7 @@ def test_one_state_bellman_backup_by_hand():
     g = 1 / np.sqrt(0 + 0 + cfg.safety_eps) + 0.5 * 1 + 0.25 * 1 + 0.1 * 0
     expected_next = op.expected_next(J, pol)[0, 0, 1, 1, 1]
     assert expected_next == pytest.approx(ev, abs=1e-12)
-    pol_new, q = op.improve(J, pol)
+    pol_new, q, _ = op.improve(J, pol)
     # a=+1: v_int' = 1.5 (clamped 1); vX' = 1 + (w - 1) * 0.5 -> 1 (w=+1) or 0 (w=-1: weight 0.5 on node 1)
     ev_up = 16 * 0.125 + 8 * 0.25 + 4 * (0.75 * 1 + 0.25 * 0.5) + 2 * 1.0 + 1 * 1.0
     q_down, q_up = g + 0.9 * ev, g + 0.9 * ev_up
@@ -124,7 +124,7 @@ def test_policy_iteration_never_increases_cost():
     J, _, _ = op.evaluate(pol, None, 1e-10, 2000)
     values = [J]
     for _ in range(6):
-        pol_new, _ = op.improve(J, pol)
+        pol_new, _, _ = op.improve(J, pol)
         if np.array_equal(pol_new, pol):
             break
         pol = pol_new
@@ -152,5 +152,108 @@ def test_fast_solver_matches_reference():
         assert np.allclose(np.asarray(Pa.sum(axis=1)).ravel(), 1.0)
     pol_ref, J_ref, _ = reference.policy_iteration(cfg, tpm)
     r = policy_iteration(cfg, tpm, progress=False)
+    assert np.allclose(r.value.ravel(), J_ref, rtol=1e-6)
+    assert np.mean(r.policy.ravel() == pol_ref) > 0.999
+
+
+def _reference_case(role: str):
+    """A small MDP with the reference implementation's transition matrices P_a and costs g(s, a)."""
+    from policy_tools import reference
+
+    d = small_config(role)
+    d["grid"] = {"x_rel": [-20.0, 20.0, 6], "y_rel": [-0.5, 4.5, 3], "vx_rel": [-2.0, 2.0, 9],
+                 "vy_rel": [-1.5, 1.5, 5], "v_int": [-4.0, 4.0, 5]}
+    cfg = MDPConfig.from_dict(d)
+    rng = np.random.default_rng(3)
+    n = 300
+    tpm = build(Samples(rng.uniform(-20, 20, n), rng.uniform(0, 4, n), rng.uniform(-2, 2, n),
+                        rng.normal(0, 1, n), rng.normal(0, 0.5, n)), role)
+    return cfg, tpm, reference.transition_matrices(cfg, tpm), reference.cost_matrix(cfg)
+
+
+@pytest.mark.parametrize("role", ["lkv", "lcv"])
+def test_improve_returns_gaps_and_searches_only_the_rows_asked(role):
+    """Against Q(s, a) = g(s, a) + gamma (P_a J)(s) from the reference's explicit matrices: the best
+    action, its Q, the gap to the next best; rows left out keep their action and get Q(s, pi(s))."""
+    cfg, tpm, P, G = _reference_case(role)
+    op = Operator(cfg, tpm)
+    rng = np.random.default_rng(4)
+    J = rng.uniform(0, 50, cfg.shape)
+    pol = rng.integers(0, len(P), cfg.shape).astype(np.int32)
+    Q = G + cfg.gamma * np.stack([Pa @ J.ravel() for Pa in P], axis=1)
+    Qs = np.sort(Q, axis=1)
+    new_pol, q, gap = op.improve(J, pol)
+    assert np.allclose(q.ravel(), Qs[:, 0], rtol=1e-12)
+    assert np.array_equal(new_pol.ravel(), Q.argmin(axis=1))  # random J: no ties
+    assert np.allclose(gap.ravel(), Qs[:, 1] - Qs[:, 0], rtol=1e-9, atol=1e-9)
+    rows = rng.random(cfg.shape[:-1]) < 0.3
+    sub_pol, sub_q, sub_gap = op.improve(J, pol, rows)
+    sel = np.broadcast_to(rows[..., None], cfg.shape)
+    assert np.array_equal(sub_pol[sel], new_pol[sel]) and np.allclose(sub_q[sel], q[sel], rtol=1e-12)
+    assert np.allclose(sub_gap[sel], gap[sel], rtol=1e-9, atol=1e-9)
+    assert np.array_equal(sub_pol[~sel], pol[~sel]) and np.all(np.isinf(sub_gap[~sel]))
+    q_pol = np.take_along_axis(Q, pol.reshape(-1, 1), axis=1).reshape(cfg.shape)
+    assert np.allclose(sub_q[~sel], q_pol[~sel], rtol=1e-12)
+    # a coarse tie tolerance keeps the current action when the best is not better by enough; the gap
+    # is then measured from the kept action (negative: another action is slightly better)
+    tie = 0.01
+    op_tie = Operator(MDPConfig.from_dict({**cfg.to_dict(), "solver": {"tie_tol": tie}}), tpm)
+    kept_pol, kept_q, kept_gap = op_tie.improve(J, pol)
+    q_cur = q_pol.ravel()
+    keep = ~(Qs[:, 0] < q_cur - tie * (np.abs(q_cur) + 1))
+    assert 0 < keep.mean() < 1
+    assert np.array_equal(kept_pol.ravel(), np.where(keep, pol.ravel(), Q.argmin(axis=1)))
+    Q_other = Q.copy()
+    Q_other[np.arange(len(Q)), kept_pol.ravel()] = np.inf
+    assert np.allclose(kept_gap.ravel(), Q_other.min(axis=1) - kept_q.ravel(), rtol=1e-9, atol=1e-9)
+    assert np.any(kept_gap.ravel()[keep] < 0)
+
+
+@pytest.mark.parametrize("role", ["lkv", "lcv"])
+def test_local_max_covers_every_reachable_next_state(role):
+    """Action elimination is only sound if Q(s, .) depends on J inside the window local_max uses: a
+    change of J at one node must show in local_max at every state with a transition to that node."""
+    cfg, tpm, P, _ = _reference_case(role)
+    op = Operator(cfg, tpm)
+    reach = sum(abs(Pa) for Pa in P).tocsc()
+    rng = np.random.default_rng(5)
+    nodes = np.r_[0, reach.shape[1] - 1, rng.choice(reach.shape[1], 60, replace=False)]
+    for node in nodes:
+        spike = np.zeros(cfg.n_states)
+        spike[node] = 1.0
+        bound = op.local_max(spike.reshape(cfg.shape)).ravel()
+        sources = reach[:, node].nonzero()[0]
+        assert len(sources) > 0 and np.all(bound[sources] >= 1.0), f"node {node}"
+    assert op.local_max(np.zeros(cfg.shape)).max() == 0.0
+
+
+def test_bicgstab_solves_a_nonsymmetric_system():
+    """The in-place BiCGSTAB against a dense solve of (I - gamma P) x = b, P a random stochastic matrix."""
+    from policy_tools.solver import bicgstab
+
+    rng = np.random.default_rng(6)
+    n = 400
+    P = rng.random((n, n)) ** 8
+    P /= P.sum(axis=1, keepdims=True)
+    A = np.eye(n) - 0.95 * P
+    b = rng.normal(size=n)
+    x = np.zeros(n)
+    iters, res = bicgstab(lambda y, out: np.matmul(A, y, out=out), b, x, 1e-12, 500)
+    assert 0 < iters < 500 and res <= 1e-12
+    assert np.allclose(x, np.linalg.solve(A, b), rtol=1e-9, atol=1e-10)
+    x0 = x.copy()
+    assert bicgstab(lambda y, out: np.matmul(A, y, out=out), b, x, 1e-6, 500)[0] == 0  # already solved
+    assert np.array_equal(x, x0)
+
+
+def test_action_elimination_leaves_the_solution_unchanged():
+    """The fast solver searches fewer rows once J settles; its policy is still the reference's."""
+    from policy_tools import reference
+
+    cfg, tpm, _, _ = _reference_case("lkv")
+    r = policy_iteration(cfg, tpm, progress=False)
+    searched = [it["searched_rows"] for it in r.report["iterations"]]
+    assert min(searched) < 0.5 * np.prod(cfg.shape[:-1])  # the elimination did act
+    pol_ref, J_ref, _ = reference.policy_iteration(cfg, tpm)
     assert np.allclose(r.value.ravel(), J_ref, rtol=1e-6)
     assert np.mean(r.policy.ravel() == pol_ref) > 0.999
