@@ -122,25 +122,6 @@ def build_transitions(cfg: MDPConfig, tpm: TPM) -> Transitions:
     )
 
 
-@nb.njit(parallel=True, cache=True)
-def _interp_vint(V, im0, wi1, out):
-    """out[a] = V interpolated along v_int at v_int' = v_int + a_X dt (for each own a_X index a)."""
-    n_ax = im0.shape[1]
-    NX = V.shape[0]
-    for i in nb.prange(NX):
-        for a in range(n_ax):
-            for j in range(V.shape[1]):
-                for k in range(V.shape[2]):
-                    for l in range(V.shape[3]):
-                        for m in range(V.shape[4]):
-                            m0 = im0[m, a]
-                            f = wi1[m, a]
-                            val = (1.0 - f) * V[i, j, k, l, m0]
-                            if f != 0.0:
-                                val += f * V[i, j, k, l, m0 + 1]
-                            out[a, i, j, k, l, m] = val
-
-
 @nb.njit(inline="always")
 def _xy_corners(T_ix0, T_wx1, T_iy0, T_wy1, i, j, k, l, sx, sy, off, wc):
     """The four X'/Y' corners of state row (i, j, k, l): flat offsets (strides ``sx``, ``sy``) and
@@ -173,29 +154,32 @@ def _vm_interp(flat, idx, fm, one, fk, sk):
 
 
 @nb.njit(parallel=True, cache=True, fastmath=True)
-def _improve(VI, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, act_ax, act_ay, w_ax, w_ay,
-             sup_n, sup_w, sup_p, g_state, g_act, gamma, policy, tie_tol, rows, out_v, out_pol, out_gap):
+def _improve(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, act_ax, act_ay, w_ax, w_ay,
+             sup_n, sup_w, sup_p, T_im0, T_wi1, g_state, g_act, gamma, policy, tie_tol, rows, out_v, out_pol,
+             out_gap):
     """Greedy backup of the state rows selected by ``rows`` (an (X, Y, vX, vY) mask): out_pol = the
     best action, out_v = its Q(s, a) and out_gap = how much worse the next best action is.  Ties
     (within a relative ``tie_tol``) keep the current ``policy``, so policy iteration cannot cycle
     between equal actions.
 
-    Actions are visited in index order, own a_X outer and a_Y inner.  The innermost loops run along
-    contiguous memory and sum the four X'/Y' corners at once: along v_int for the LKV (whose vY' moves
-    with the opponent's outcome), along (vY', v_int) for the LCV, whose own a_Y only picks which vY'
-    rows of that sum it reads.
+    The sums are linear, so a row first combines its four X'/Y' corners into one slab of J over the
+    (vX', vY', v_int') nodes it can reach (long contiguous runs), then sums the opponent's outcomes per
+    own a_X out of that slab, and interpolates along v_int last.  Actions are visited in index order,
+    own a_X outer and a_Y inner.
     """
     NX, NY, NV, NVY, NI = policy.shape
     n_act = act_ax.shape[0]
-    n_ax = VI.shape[0]
+    n_ax = T_kv0.shape[1]
     n_ay = n_act // n_ax
+    n_wax = T_kv0.shape[2]
+    n_yi = T_lv0.shape[1]
     sk = NVY * NI
     sy = NV * sk
     sx = NY * sy
-    plane = NX * sx
     for i in nb.prange(NX):
-        flat = VI.reshape(-1)
-        acc = np.empty(NVY * NI)
+        flat = J.reshape(-1)
+        slab = np.empty(NV * NVY * NI)
+        h = np.empty(NVY * NI)
         best = np.empty(NI)
         best2 = np.empty(NI)
         best_a = np.empty(NI, np.int32)
@@ -214,56 +198,77 @@ def _improve(VI, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own,
             for m in range(NI):
                 best[m] = np.inf
                 best2[m] = np.inf
-            # vY' rows the sums need: all of the LCV's a_Y choices, or the LKV's single row
+            # the vX' and vY' nodes this row can reach
+            kmin = NV
+            kmax = 0
+            for axi in range(n_ax):
+                for wx in range(n_wax):
+                    k0 = T_kv0[k, axi, wx]
+                    kmin = min(kmin, k0)
+                    kmax = max(kmax, k0 + 1 if T_wv1[k, axi, wx] != 0.0 else k0)
             lmin = NVY
             lmax = 0
-            for yi in range(n_ay if vy_own else 1):
-                l0 = T_lv0[l, yi] if vy_own else 0
+            for yi in range(n_yi):
+                l0 = T_lv0[l, yi]
                 lmin = min(lmin, l0)
                 lmax = max(lmax, l0 + 1 if T_wl1[l, yi] != 0.0 else l0)
-            run = (lmax - lmin + 1) * NI if vy_own else NI
-            for axi in range(n_ax):
+            run = (lmax - lmin + 1) * NI  # one vX' node's (vY', v_int') block
+            # slab[vX' - kmin, vY' - lmin, v_int'] = sum over the corners of wc * J[X'_c, Y'_c, vX', vY', v_int']
+            for kk in range(kmax - kmin + 1):
+                base = (kmin + kk) * sk + lmin * NI
+                o0, o1, o2, o3 = base + off[0], base + off[1], base + off[2], base + off[3]
+                r0, r1, r2, r3 = flat[o0:o0 + run], flat[o1:o1 + run], flat[o2:o2 + run], flat[o3:o3 + run]
+                dst = slab[kk * run:(kk + 1) * run]
+                w0, w1, w2, w3 = wc[0], wc[1], wc[2], wc[3]
                 for q in range(run):
-                    acc[q] = 0.0
+                    dst[q] = w0 * r0[q] + w1 * r1[q] + w2 * r2[q] + w3 * r3[q]
+            for axi in range(n_ax):
+                # h[vY' - lmin, v_int'] = sum over outcomes of p * (vX' interpolation) * slab; the LKV's
+                # vY' moves with the outcome, so it sums straight into its single row
+                hn = run if vy_own else NI
+                for q in range(hn):
+                    h[q] = 0.0
                 for t in range(ns):
                     w = sup_w[i, j, k, t]
                     p = sup_p[i, j, k, t]
-                    k0 = T_kv0[k, axi, w_ax[w]]
+                    k0 = T_kv0[k, axi, w_ax[w]] - kmin
                     fk = T_wv1[k, axi, w_ax[w]]
                     for ck in range(2):
                         wk = fk if ck else 1.0 - fk
                         if wk == 0.0:
                             continue
                         if vy_own:
+                            src = slab[(k0 + ck) * run:(k0 + ck + 1) * run]
                             pw = p * wk
-                            base = axi * plane + (k0 + ck) * sk + lmin * NI
-                            o0, o1, o2, o3 = base + off[0], base + off[1], base + off[2], base + off[3]
-                            w0, w1, w2, w3 = pw * wc[0], pw * wc[1], pw * wc[2], pw * wc[3]
-                            r0, r1, r2, r3 = flat[o0:o0 + run], flat[o1:o1 + run], flat[o2:o2 + run], flat[o3:o3 + run]
                             for q in range(run):
-                                acc[q] += w0 * r0[q] + w1 * r1[q] + w2 * r2[q] + w3 * r3[q]
+                                h[q] += pw * src[q]
                             continue
-                        l0 = T_lv0[l, w_ay[w]]
+                        l0 = T_lv0[l, w_ay[w]] - lmin
                         fl = T_wl1[l, w_ay[w]]
                         for cl in range(2):
                             wl = fl if cl else 1.0 - fl
                             if wl == 0.0:
                                 continue
+                            o = (k0 + ck) * run + (l0 + cl) * NI
+                            src = slab[o:o + NI]
                             pw = p * wk * wl
-                            base = axi * plane + (k0 + ck) * sk + (l0 + cl) * NI
-                            o0, o1, o2, o3 = base + off[0], base + off[1], base + off[2], base + off[3]
-                            w0, w1, w2, w3 = pw * wc[0], pw * wc[1], pw * wc[2], pw * wc[3]
-                            r0, r1, r2, r3 = flat[o0:o0 + NI], flat[o1:o1 + NI], flat[o2:o2 + NI], flat[o3:o3 + NI]
                             for m in range(NI):
-                                acc[m] += w0 * r0[m] + w1 * r1[m] + w2 * r2[m] + w3 * r3[m]
+                                h[m] += pw * src[m]
                 for ayi in range(n_ay):
                     a = axi * n_ay + ayi
                     row0 = (T_lv0[l, ayi] - lmin) * NI if vy_own else 0
                     fl = T_wl1[l, ayi] if vy_own else 0.0
                     for m in range(NI):
-                        v = acc[row0 + m]
+                        m0 = T_im0[m, axi]
+                        fm = T_wi1[m, axi]
+                        v = h[row0 + m0]
+                        if fm != 0.0:
+                            v += fm * (h[row0 + m0 + 1] - v)
                         if fl != 0.0:
-                            v = (1.0 - fl) * v + fl * acc[row0 + NI + m]
+                            v2 = h[row0 + NI + m0]
+                            if fm != 0.0:
+                                v2 += fm * (h[row0 + NI + m0 + 1] - v2)
+                            v += fl * (v2 - v)
                         qv = g_state[i, j, m] + g_act[a] + gamma * v
                         if a == pol[m]:
                             cur_q[m] = qv
@@ -390,7 +395,6 @@ class Operator:
         self.cfg = cfg
         self.T = build_transitions(cfg, tpm)
         self.shape = cfg.shape
-        self._VI = np.empty((cfg.ax.n,) + self.shape)
         self._work: np.ndarray | None = None
 
     def _tables(self) -> tuple:
@@ -436,7 +440,6 @@ class Operator:
         fewer than half); the others keep their action, with Q(s, pi(s)) from one product and a gap of
         +inf.
         """
-        _interp_vint(J, self.T.im0, self.T.wi1, self._VI)
         pol = policy.copy()
         gap = np.full(self.shape, np.inf)
         q = np.full(self.shape, np.nan)  # touched here: kernels writing fresh pages run markedly slower
@@ -445,7 +448,7 @@ class Operator:
         else:
             _expect(J, *self._tables(), self.T.im0, self.T.wi1, policy, 0.0, self.cfg.gamma, q)
             q += self.stage_cost(policy)
-        _improve(self._VI, *self._tables(), self.T.g_state, self.T.g_act, self.cfg.gamma, policy,
+        _improve(J, *self._tables(), self.T.im0, self.T.wi1, self.T.g_state, self.T.g_act, self.cfg.gamma, policy,
                  float(self.cfg.solver.get("tie_tol", 1e-9)), rows, q, pol, gap)
         return pol, q, gap
 
