@@ -3,7 +3,7 @@
 #   docker build -f docker/Dockerfile -t lane-change-sim:jazzy .              # target ros (default)
 #   docker build -f docker/Dockerfile --target pip -t lane-change-sim:pip .   # plain Python + PyPI ROS wheels
 #
-# Both hold the project and the default SDP policies (solved at build time, about 2 minutes), so that
+# Both hold the project and the default SDP policies (solved at build time, about a minute), so that
 # every container starts its nodes at once.  Not built by this repository's CI (no Docker engine there).
 
 # ---- source: the project files both images install ----------------------------------------------
