@@ -565,8 +565,9 @@ def _policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool, max_iter: int | 
     pol = initial_policy(cfg)
     J, n_ev, res = op.evaluate(pol, None, max(rtol, float(s.get("init_eval_rtol", 0.1))), eval_maxiter, residual=False)
     exact = False  # is J the value of pol to the full tolerance?
-    # Action elimination: every Q(s, a) moves by at most gamma |dJ|_inf when J moves by dJ, so a state
-    # whose next best action is worse by more than 2 gamma (sum of |dJ|_inf since its last search)
+    # Action elimination: when J moves by dJ, every Q(s, a) moves by at most gamma times the largest
+    # |dJ| over the nodes s can reach (op.local_max; weights and probabilities are >= 0 and sum to 1), so
+    # a state whose next best action is worse by more than twice that (summed since its last search)
     # cannot change its action; only rows holding other states are searched again.
     slack = None
     n_rows = int(np.prod(cfg.shape[:-1]))
