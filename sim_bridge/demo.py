@@ -35,8 +35,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{role.upper()} policy: {default_policy(role)}")
     env = dict(os.environ)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))  # a domain of this run's own
     env["PATH"] = f"{Path(sys.executable).parent}:{env.get('PATH', '')}"
-    print(f"networked run: ROS_DOMAIN_ID={env.get('ROS_DOMAIN_ID', '0')}, discovery {env['ROS_AUTOMATIC_DISCOVERY_RANGE']}")
+    print(f"networked run: ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, discovery {env['ROS_AUTOMATIC_DISCOVERY_RANGE']}")
     rc = subprocess.call(["bash", str(REPO / "ros2_ws" / "launch" / "run_scenario.sh"), "--lkv", "sdp", "--lcv", "sdp",
                           "--seed", str(a.seed), "--out", str(a.out)], env=env)
     if not (a.out / "summary.json").is_file():

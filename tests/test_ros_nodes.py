@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -88,9 +89,14 @@ def test_mismatched_policy_stops_the_run_at_start(tmp_path):
     r = run_script(["--lkv-policy", lcv_policy, "--seed", "0", "--out", str(tmp_path / "run")], ros_env(), timeout=60)
     assert r.returncode == 2
     assert "lkv-sdp_driver could not start" in r.stderr and "is an LCV policy" in r.stderr
+    assert "ROS_DOMAIN_ID was not set" not in r.stderr
     assert not node_processes()
-    r = run_script(["--lcv", "gt", "--lkv", "idm", "--decision-dt", "0.07", "--out", str(tmp_path / "r2")], ros_env(), timeout=60)
+    env = ros_env()
+    del env["ROS_DOMAIN_ID"]  # unset: the run takes a domain of its own and says which
+    r = run_script(["--lcv", "gt", "--lkv", "idm", "--decision-dt", "0.07", "--out", str(tmp_path / "r2")], env, timeout=60)
     assert r.returncode == 2 and "decision_dt" in r.stderr
+    m = re.search(r"this run uses ROS_DOMAIN_ID=(\d+)", r.stderr)
+    assert m and 100 <= int(m.group(1)) <= 199, r.stderr
     assert not node_processes()
 
 

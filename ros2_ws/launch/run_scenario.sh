@@ -11,7 +11,7 @@
 # Nodes run as `ros2 run lane_change_sim <exe>` on a full ROS 2 install (after colcon build and
 # sourcing), else as the same executables from the project's pip install (PATH or ./.venv/bin).
 # Discovery stays on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) unless --network is given;
-# ROS_DOMAIN_ID is taken from the environment.
+# ROS_DOMAIN_ID is taken from the environment; unset, the run picks one of its own (100-199) and says so.
 set -u
 
 usage() {
@@ -89,6 +89,10 @@ if [ -e "$OUT/metadata.yaml" ] || ls "$OUT"/*.mcap >/dev/null 2>&1; then
 fi
 mkdir -p "$OUT/logs"
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
+if [ -z "${ROS_DOMAIN_ID:-}" ]; then  # a domain of its own, so that concurrent runs cannot cross-talk
+  export ROS_DOMAIN_ID=$(( 100 + $$ % 100 ))
+  echo "run_scenario.sh: ROS_DOMAIN_ID was not set; this run uses ROS_DOMAIN_ID=$ROS_DOMAIN_ID" >&2
+fi
 export ROS_LOG_DIR="${ROS_LOG_DIR:-$OUT/logs/ros}"
 export RCUTILS_COLORIZED_OUTPUT=0
 
