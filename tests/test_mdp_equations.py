@@ -257,3 +257,25 @@ def test_action_elimination_leaves_the_solution_unchanged():
     pol_ref, J_ref, _ = reference.policy_iteration(cfg, tpm)
     assert np.allclose(r.value.ravel(), J_ref, rtol=1e-6)
     assert np.mean(r.policy.ravel() == pol_ref) > 0.999
+
+
+@pytest.mark.parametrize("role", ["lkv", "lcv"])
+@pytest.mark.parametrize("degenerate", ["v_int", "vy_rel"])
+def test_single_node_axes_match_the_reference(role, degenerate):
+    """Axes of one node (the kernels' edge cases: no next node to interpolate towards) still solve
+    to the reference implementation's values."""
+    from policy_tools import reference
+
+    d = small_config(role)
+    d["grid"] = {"x_rel": [-20.0, 20.0, 6], "y_rel": [-0.5, 4.5, 3], "vx_rel": [-2.0, 2.0, 9],
+                 "vy_rel": [-1.5, 1.5, 5], "v_int": [-4.0, 4.0, 5]}
+    d["grid"][degenerate] = [0.0, 0.0, 1]
+    cfg = MDPConfig.from_dict(d)
+    rng = np.random.default_rng(7)
+    n = 300
+    tpm = build(Samples(rng.uniform(-20, 20, n), rng.uniform(0, 4, n), rng.uniform(-2, 2, n),
+                        rng.normal(0, 1, n), rng.normal(0, 0.5, n)), role)
+    pol_ref, J_ref, _ = reference.policy_iteration(cfg, tpm)
+    r = policy_iteration(cfg, tpm, progress=False)
+    assert r.report["converged"]
+    assert np.allclose(r.value.ravel(), J_ref, rtol=1e-6)
