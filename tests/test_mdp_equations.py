@@ -136,17 +136,22 @@ def test_policy_iteration_never_increases_cost():
         assert b.sum() < a.sum()
 
 
+def _small_case(role: str, seed: int, **grid: list) -> tuple[MDPConfig, object]:
+    """A grid the reference implementation can hold, with a TPM from random driving samples."""
+    d = small_config(role)
+    d["grid"] = {"x_rel": [-20.0, 20.0, 6], "y_rel": [-0.5, 4.5, 3], "vx_rel": [-2.0, 2.0, 9],
+                 "vy_rel": [-1.5, 1.5, 5], "v_int": [-4.0, 4.0, 5], **grid}
+    rng = np.random.default_rng(seed)
+    n = 300
+    tpm = build(Samples(rng.uniform(-20, 20, n), rng.uniform(0, 4, n), rng.uniform(-2, 2, n),
+                        rng.normal(0, 1, n), rng.normal(0, 0.5, n)), role)
+    return MDPConfig.from_dict(d), tpm
+
+
 def test_fast_solver_matches_reference():
     from policy_tools import reference
 
-    d = small_config("lkv")
-    d["grid"] = {"x_rel": [-20.0, 20.0, 6], "y_rel": [-0.5, 4.5, 3], "vx_rel": [-2.0, 2.0, 9],
-                 "vy_rel": [-1.5, 1.5, 9], "v_int": [-4.0, 4.0, 5]}
-    cfg = MDPConfig.from_dict(d)
-    rng = np.random.default_rng(2)
-    n = 300
-    tpm = build(Samples(rng.uniform(-20, 20, n), rng.uniform(0, 4, n), rng.uniform(-2, 2, n),
-                        rng.normal(0, 1, n), rng.normal(0, 0.5, n)), "lkv")
+    cfg, tpm = _small_case("lkv", 2, vy_rel=[-1.5, 1.5, 9])
     P = reference.transition_matrices(cfg, tpm)
     for Pa in P:
         assert np.allclose(np.asarray(Pa.sum(axis=1)).ravel(), 1.0)
@@ -160,14 +165,7 @@ def _reference_case(role: str):
     """A small MDP with the reference implementation's transition matrices P_a and costs g(s, a)."""
     from policy_tools import reference
 
-    d = small_config(role)
-    d["grid"] = {"x_rel": [-20.0, 20.0, 6], "y_rel": [-0.5, 4.5, 3], "vx_rel": [-2.0, 2.0, 9],
-                 "vy_rel": [-1.5, 1.5, 5], "v_int": [-4.0, 4.0, 5]}
-    cfg = MDPConfig.from_dict(d)
-    rng = np.random.default_rng(3)
-    n = 300
-    tpm = build(Samples(rng.uniform(-20, 20, n), rng.uniform(0, 4, n), rng.uniform(-2, 2, n),
-                        rng.normal(0, 1, n), rng.normal(0, 0.5, n)), role)
+    cfg, tpm = _small_case(role, 3)
     return cfg, tpm, reference.transition_matrices(cfg, tpm), reference.cost_matrix(cfg)
 
 
@@ -266,15 +264,7 @@ def test_single_node_axes_match_the_reference(role, degenerate):
     to the reference implementation's values."""
     from policy_tools import reference
 
-    d = small_config(role)
-    d["grid"] = {"x_rel": [-20.0, 20.0, 6], "y_rel": [-0.5, 4.5, 3], "vx_rel": [-2.0, 2.0, 9],
-                 "vy_rel": [-1.5, 1.5, 5], "v_int": [-4.0, 4.0, 5]}
-    d["grid"][degenerate] = [0.0, 0.0, 1]
-    cfg = MDPConfig.from_dict(d)
-    rng = np.random.default_rng(7)
-    n = 300
-    tpm = build(Samples(rng.uniform(-20, 20, n), rng.uniform(0, 4, n), rng.uniform(-2, 2, n),
-                        rng.normal(0, 1, n), rng.normal(0, 0.5, n)), role)
+    cfg, tpm = _small_case(role, 7, **{degenerate: [0.0, 0.0, 1]})
     pol_ref, J_ref, _ = reference.policy_iteration(cfg, tpm)
     r = policy_iteration(cfg, tpm, progress=False)
     assert r.report["converged"]
