@@ -54,9 +54,10 @@ class Axis:
 def linear_weights(axis: Axis, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """1-D linear interpolation on ``axis`` for query values ``q``.
 
-    Returns ``(i0, w1, clamped)``: the value at ``q`` is ``(1 - w1) * f[i0] + w1 * f[i0 + 1]``
-    (``i0 + 1`` is clipped to the last node, where ``w1`` is 0).  ``clamped`` flags queries that were
-    outside ``[lo, hi]`` and were moved onto the nearest end node.
+    Returns ``(i0, w1, clamped)``: the value at ``q`` is ``(1 - w1) * f[i0] + w1 * f[i0 + 1]``, with
+    ``i0 <= n - 2`` (a query on or beyond the last node gives ``i0 = n - 2, w1 = 1``; a one-node axis
+    gives ``0, 0``).  ``clamped`` flags queries that were outside ``[lo, hi]`` and were moved onto the
+    nearest end node.
     """
     q = np.asarray(q, dtype=float)
     clamped = (q < axis.lo) | (q > axis.hi)

@@ -122,6 +122,9 @@ def build_transitions(cfg: MDPConfig, tpm: TPM) -> Transitions:
     )
 
 
+_NONE = 1e300  # 'no action yet' in the improvement's running minima
+
+
 @nb.njit(inline="always")
 def _xy_corners(T_ix0, T_wx1, T_iy0, T_wy1, i, j, k, l, sx, sy, off, wc):
     """The four X'/Y' corners of state row (i, j, k, l): flat offsets (strides ``sx``, ``sy``) and
@@ -154,9 +157,8 @@ def _vm_interp(flat, idx, fm, one, fk, sk):
 
 
 @nb.njit(parallel=True, cache=True, fastmath=True)
-def _improve(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, act_ax, act_ay, w_ax, w_ay,
-             sup_n, sup_w, sup_p, T_im0, T_wi1, g_state, g_act, gamma, policy, tie_tol, rows, out_v, out_pol,
-             out_gap):
+def _improve(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, w_ax, w_ay, sup_n, sup_w, sup_p,
+             T_im0, T_wi1, g_state, g_act, gamma, policy, tie_tol, rows, out_v, out_pol, out_gap):
     """Greedy backup of the state rows selected by ``rows`` (an (X, Y, vX, vY) mask): out_pol = the
     best action, out_v = its Q(s, a) and out_gap = how much worse the next best action is.  Ties
     (within a relative ``tie_tol``) keep the current ``policy``, so policy iteration cannot cycle
@@ -168,7 +170,7 @@ def _improve(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, 
     own a_X outer and a_Y inner.
     """
     NX, NY, NV, NVY, NI = policy.shape
-    n_act = act_ax.shape[0]
+    n_act = g_act.shape[0]
     n_ax = T_kv0.shape[1]
     n_ay = n_act // n_ax
     n_wax = T_kv0.shape[2]
@@ -196,8 +198,8 @@ def _improve(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, 
             _xy_corners(T_ix0, T_wx1, T_iy0, T_wy1, i, j, k, l, sx, sy, off, wc)
             pol = policy[i, j, k, l]
             for m in range(NI):
-                best[m] = np.inf
-                best2[m] = np.inf
+                best[m] = _NONE  # finite: fastmath assumes no infinities
+                best2[m] = _NONE
             # the vX' and vY' nodes this row can reach
             kmin = NV
             kmax = 0
@@ -289,8 +291,8 @@ def _improve(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, 
 
 
 @nb.njit(parallel=True, cache=True, fastmath=True)
-def _expect(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, act_ax, act_ay, w_ax, w_ay,
-            sup_n, sup_w, sup_p, T_im0, T_wi1, policy, c_self, c_next, out_v):
+def _expect(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, w_ax, w_ay, sup_n, sup_w, sup_p,
+            T_im0, T_wi1, act_ax, act_ay, policy, c_self, c_next, out_v):
     """Policy evaluation's backup: out_v = c_self J + c_next P_pi J, with P_pi J the expected
     (interpolated) J of the next state; (1, -gamma) gives BiCGSTAB's product (I - gamma P_pi) J.
 
@@ -399,8 +401,8 @@ class Operator:
 
     def _tables(self) -> tuple:
         T = self.T
-        return (T.ix0, T.wx1, T.iy0, T.wy1, T.kv0, T.wv1, T.lv0, T.wl1, T.vy_own, T.act_ax, T.act_ay,
-                T.w_ax, T.w_ay, T.sup_n, T.sup_w, T.sup_p)
+        return (T.ix0, T.wx1, T.iy0, T.wy1, T.kv0, T.wv1, T.lv0, T.wl1, T.vy_own, T.w_ax, T.w_ay, T.sup_n, T.sup_w,
+                T.sup_p, T.im0, T.wi1)
 
     def expected_next(self, J: np.ndarray, policy: np.ndarray) -> np.ndarray:
         """(P_pi J)(s): expected J of the next state under ``policy``."""
@@ -410,7 +412,7 @@ class Operator:
 
     def _product(self, J: np.ndarray, policy: np.ndarray, c_self: float, c_next: float, out: np.ndarray) -> None:
         """out = c_self J + c_next P_pi J, in place."""
-        _expect(J, *self._tables(), self.T.im0, self.T.wi1, policy, c_self, c_next, out)
+        _expect(J, *self._tables(), self.T.act_ax, self.T.act_ay, policy, c_self, c_next, out)
 
     def local_max(self, d: np.ndarray) -> np.ndarray:
         """An upper bound, per state, of ``d`` over every next-state node any action and outcome can
@@ -446,9 +448,9 @@ class Operator:
         if rows is None or 2 * np.count_nonzero(rows) > rows.size:  # most rows: skip the extra product
             rows = np.ones(self.shape[:-1], np.bool_)
         else:
-            _expect(J, *self._tables(), self.T.im0, self.T.wi1, policy, 0.0, self.cfg.gamma, q)
+            _expect(J, *self._tables(), self.T.act_ax, self.T.act_ay, policy, 0.0, self.cfg.gamma, q)
             q += self.stage_cost(policy)
-        _improve(J, *self._tables(), self.T.im0, self.T.wi1, self.T.g_state, self.T.g_act, self.cfg.gamma, policy,
+        _improve(J, *self._tables(), self.T.g_state, self.T.g_act, self.cfg.gamma, policy,
                  float(self.cfg.solver.get("tie_tol", 1e-9)), rows, q, pol, gap)
         return pol, q, gap
 
@@ -480,11 +482,12 @@ def bicgstab(apply: Callable[[np.ndarray, np.ndarray], None], b: np.ndarray, x: 
 
     ``apply(y, out)`` writes A y into ``out``.  The five work vectors (rows of ``work``, allocated if
     not given) are updated in place with BLAS, so an iteration costs its two products and a few passes
-    over memory.  Stops when the recursive residual is below ``rtol * |b|``; returns (iterations, that
-    relative residual).
+    over memory.  Stops when the recursive residual is below ``rtol * |b|`` or after ``maxiter``
+    iterations; returns (iterations, that relative residual), so a caller sees which it was.
     """
-    if not (x.flags.c_contiguous and x.dtype == np.float64 and x.ndim == 1):
-        raise ValueError("bicgstab updates x in place: it must be a contiguous 1-D float64 array")
+    for name, a, shape in (("x", x, b.shape), ("work", work, (5,) + b.shape)):
+        if a is not None and not (a.flags.c_contiguous and a.dtype == np.float64 and a.shape == shape):
+            raise ValueError(f"bicgstab updates {name} in place: it must be a contiguous float64 array of shape {shape}")
     bnorm = float(dnrm2(b)) or 1e-300
     r, rt, p, v, t = np.empty((5, b.size)) if work is None else work
     apply(x, v)
@@ -570,20 +573,19 @@ def _policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool, max_iter: int | 
     # a state whose next best action is worse by more than twice that (summed since its last search)
     # cannot change its action; only rows holding other states are searched again.
     slack = None
-    n_rows = int(np.prod(cfg.shape[:-1]))
     iterations = []
     converged = False
     bar = tqdm(range(1, max_iter + 1), desc=f"policy iteration ({cfg.role}, {cfg.n_states:,} states)",
                disable=not progress, unit="it", leave=False)
     for it in bar:
         ti = time.perf_counter()
-        rows = None if slack is None else (slack <= 0.0).any(axis=-1)
-        new_pol, q, gap = op.improve(J, pol, rows)
-        slack = gap if rows is None else np.where(rows[..., None], gap, slack)
+        new_pol, q, gap = op.improve(J, pol, None if slack is None else (slack <= 0.0).any(axis=-1))
+        searched = np.isfinite(gap)  # improve may search more rows than asked
+        slack = gap if slack is None else np.where(searched, gap, slack)
         changes = int(np.count_nonzero(new_pol != pol))
         bellman_res = float(np.max(np.abs(J - q)))
         rec = {"iteration": it, "policy_changes": changes, "bellman_residual": bellman_res,
-               "searched_rows": n_rows if rows is None else int(np.count_nonzero(rows)),
+               "searched_rows": int(np.count_nonzero(searched.any(axis=-1))),
                "improve_s": round(time.perf_counter() - ti, 4)}
         bar.set_postfix(changes=changes, residual=f"{bellman_res:.2e}")
         te = time.perf_counter()
