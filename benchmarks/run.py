@@ -2,7 +2,7 @@
 measured in the same run (no timing is asserted anywhere).
 
 1. the default LKV and LCV MDPs (about 1.3 M states each): states, actions, iterations, wall time, peak
-   memory (each solve in its own process);
+   memory (each solve three times, each in its own process: the fastest and the slowest);
 2. the fast solver against the straightforward reference implementation and against pymdptoolbox's
    PolicyIteration on grids they can hold, checking that the policies agree;
 3. one policy query (nearest and linear) against scipy's RegularGridInterpolator;
@@ -45,14 +45,19 @@ print(json.dumps({{'states': cfg.n_states, 'actions': len(cfg.action_values), 'o
     return out
 
 
-def bench_default_solves(lines: list[str]) -> None:
+def bench_default_solves(lines: list[str], repeats: int = 3) -> None:
+    """Each default MDP solved ``repeats`` times, each in a fresh process: this machine's speed varies
+    by 10-30 % from minute to minute, so the table gives the fastest and the slowest solve."""
     lines += ["## Default MDPs (policy iteration, 2 cores)", "",
-              "| role | states | actions | opponent outcomes | iterations | wall s | peak MB | policy changes per iteration |",
-              "|---|---|---|---|---|---|---|---|"]
+              f"| role | states | actions | opponent outcomes | iterations | wall s, fastest of {repeats} | slowest | "
+              "peak MB | policy changes per iteration |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for role in ("lkv", "lcv"):
-        r = _solve_in_child(role)
+        runs = [_solve_in_child(role) for _ in range(repeats)]
+        r = runs[0]
+        walls = [x["wall_s"] for x in runs]
         lines.append(f"| {role.upper()} | {r['states']:,} | {r['actions']} | {r['outcomes']} | {r['iterations']} | "
-                     f"{r['wall_s']:.1f} | {r['peak_mb']:.0f} | {r['changes']} |")
+                     f"{min(walls):.1f} | {max(walls):.1f} | {max(x['peak_mb'] for x in runs):.0f} | {r['changes']} |")
         print(lines[-1], flush=True)
     lines.append("")
 
