@@ -39,6 +39,9 @@ def test_networked_run_matches_the_core_step_for_step(tmp_path, lkv, lcv, seed):
     assert r.returncode == expected, r.stderr
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["end_reason"] == direct["end_reason"] and summary["steps"] == direct["steps"]
+    # step 0 was held the whole --start-delay (the recorder being ready early does not cut it short), so the
+    # listener, which the clock does not wait for, was matched in time
+    assert json.loads((tmp_path / "run" / "clock_stats.json").read_text())["hold_s"] >= 6.0
     for role in ("lkv", "lcv"):
         for f in ("x", "y", "vx", "vy"):
             assert summary["final"][role][f] == pytest.approx(direct["final"][role][f], abs=1e-9)

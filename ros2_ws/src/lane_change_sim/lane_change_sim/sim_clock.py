@@ -66,6 +66,7 @@ class SimClock(Node):
         self.k = 0
         self.exit_code = None
         self.started = self.waiting_since = self.last_repeat = time.monotonic()
+        self.created = self.started
         self.last_tick = time.monotonic()
         self.pub = self.create_publisher(Clock, "/clock", RELIABLE)
         self.status_pub = self.create_publisher(DiagnosticArray, "/sim_clock/status", RELIABLE)
@@ -88,9 +89,10 @@ class SimClock(Node):
     def _on_observer_ready(self, msg: String) -> None:
         if msg.data in self.awaited:
             self.awaited.discard(msg.data)
-            # hold step 0 at least 1 s more, repeating it: the observer then sees step 0 from every participant
-            # (its subscriptions are matched, but each publisher may match it a little later)
-            self.started = min(self.started, time.monotonic() - self.hold_start + 1.0)
+            # hold step 0 at least 1 s more (and never less than hold_start_s in all), repeating it: the
+            # observer then sees step 0 from every participant (its subscriptions are matched, but each
+            # publisher may match it a little later), and subscribers that are not awaited get the whole delay
+            self.started = max(self.started, time.monotonic() - self.hold_start + 1.0)
             self._publish()
             self._publish()
 
@@ -127,7 +129,8 @@ class SimClock(Node):
         if self.stats_file and self.k > 0:
             wall = self.last_tick - self.first_tick
             Path(self.stats_file).write_text(json.dumps({"steps": self.k, "wall_s": wall, "steps_per_s": self.k / wall,
-                                                         "real_time_factor": self.k * self.dt / wall, "mode": self.mode}))
+                                                         "real_time_factor": self.k * self.dt / wall, "mode": self.mode,
+                                                         "hold_s": self.first_tick - self.created}))
         super().destroy_node()
 
     def _watchdog(self) -> None:
