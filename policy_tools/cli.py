@@ -31,14 +31,63 @@ def _cmd_build_tpm(a: argparse.Namespace) -> int:
     if not (a.ngsim or a.commonroad or a.bag):
         raise SystemExit("build-tpm: give at least one source (--ngsim FILE, --commonroad FILE_OR_DIR or --bag DIR)")
     settings = ExtractSettings(smooth_window_s=a.smooth_window)
-    sm = Smoothing(kappa=a.kappa, kappa_nb=a.kappa_nb, sigma_bins=a.sigma_bins, uniform_prior=a.uniform_prior)
+    sm = None if a.cv_folds else Smoothing(kappa=a.kappa, kappa_nb=a.kappa_nb, sigma_bins=a.sigma_bins,
+                                           uniform_prior=a.uniform_prior)
     out_ay = a.ay if a.role == "lkv" else None
     tpm = build_tpm_from(a.role, a.ngsim, a.commonroad, a.step, settings, sm, (a.x_rel, a.y_rel, a.vx_rel), a.ax, out_ay,
-                         bags=a.bag)
+                         bags=a.bag, cv_folds=a.cv_folds)
     tpm.save(a.out)
     p = tpm.provenance
-    print(f"wrote {a.out}: {a.role} TPM from {p['interactions']} interactions, {p['samples']} samples, "
+    print(f"wrote {a.out}: {a.role} TPM from {p['interactions']} unique interactions, {p['samples']} samples, "
           f"{len(p['sources'])} files")
+    for folder, c in p["interactions_by_folder"].items():
+        print(f"  {folder}: {c['files']} files, {c['found']} interactions found, {c['duplicates']} duplicates")
+    if "smoothing_cv" in p:
+        print(f"  smoothing chosen by {a.cv_folds}-fold grouped cross-validation: {vars(tpm.smoothing)}")
+    return 0
+
+
+def _sources(a: argparse.Namespace) -> tuple[list[str], list[str], dict[str, str], Path | None]:
+    """(NGSIM files, CommonRoad files or folders, excluded names, root) from the options, or the shipped
+    TPMs' sources when none is given."""
+    from . import defaults as d
+
+    if a.ngsim or a.commonroad:
+        return a.ngsim, a.commonroad, {}, None
+    data = d.data_dir()
+    if not data.is_dir():
+        raise FileNotFoundError(f"{data}: the NGSIM data folder is missing (give sources or set LANE_CHANGE_DATA)")
+    ngsim, commonroad = d.default_sources(data)
+    return ngsim, commonroad, d.EXCLUDED, data
+
+
+def _cmd_validate_tpm(a: argparse.Namespace) -> int:
+    import json
+
+    from .data.interactions import tpm_samples
+    from .sources import collect
+    from .validation import TpmAxes, cross_validate, plot_calibration
+
+    ngsim, commonroad, exclude, root = _sources(a)
+    col = collect(ngsim, commonroad, ExtractSettings(), root, (), frozenset(exclude))
+    per = [tpm_samples([it], a.role, a.step) for it in col.interactions]
+    out_ay = a.ay if a.role == "lkv" else Axis("ay", 0.0, 0.0, 1)
+    try:
+        v = cross_validate(per, col.groups, TpmAxes(a.role, (a.x_rel, a.y_rel, a.vx_rel), a.ax, out_ay), a.folds,
+                           calibration=bool(a.plot))
+    except ValueError as exc:
+        raise DataError(f"validate-tpm: {exc}") from None
+    print(f"{a.role.upper()} TPM: {v.n_interactions} unique interactions ({len(set(col.groups))} groups of files), "
+          f"{v.n_samples} samples, {a.folds} grouped folds of {v.fold_sizes} interactions")
+    for folder, c in col.per_folder().items():
+        print(f"  {folder}: {c['files']} files, {c['found']} interactions found, {c['duplicates']} duplicates")
+    print(v.table())
+    if a.json:
+        Path(a.json).write_text(json.dumps(v.to_dict(), indent=2))
+        print(f"wrote {a.json}")
+    if a.plot:
+        plot_calibration(v, a.plot)
+        print(f"wrote {a.plot}")
     return 0
 
 
@@ -117,37 +166,61 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="store_true", help="log every file read and every skipped row")
     sub = p.add_subparsers(dest="command", required=True)
 
+    def sources(q: argparse.ArgumentParser, bags: bool = True, default: str = "") -> None:
+        q.add_argument("--ngsim", nargs="+", default=[], metavar="FILE",
+                       help="NGSIM trajectory files (raw .txt, 18-column CSV or the 25-column data.transportation.gov export)")
+        q.add_argument("--commonroad", nargs="+", default=[], metavar="FILE_OR_DIR",
+                       help="CommonRoad scenario XML files (2017a, 2018a, 2018b, 2020a) or folders of them (searched "
+                            "recursively)" + default)
+        if bags:
+            q.add_argument("--bag", nargs="+", default=[], metavar="DIR",
+                           help="bags recorded by this simulator's mcap_recorder (e.g. human-driven runs)")
+
+    def tpm_axes(q: argparse.ArgumentParser) -> None:
+        q.add_argument("--step", type=float, default=0.5, help="time step of the MDP the TPM is for, s (default 0.5)")
+        q.add_argument("--x-rel", type=_axis_arg("x_rel"), default=DEFAULT_COND_AXES[0], metavar="LO,HI,N",
+                       help="X_rel bin centres, m (default -30,50,17; a negative LO needs --x-rel=LO,HI,N)")
+        q.add_argument("--y-rel", type=_axis_arg("y_rel"), default=DEFAULT_COND_AXES[1], metavar="LO,HI,N",
+                       help="Y_rel bin centres, m (default -0.5,4.5,6)")
+        q.add_argument("--vx-rel", type=_axis_arg("vx_rel"), default=DEFAULT_COND_AXES[2], metavar="LO,HI,N",
+                       help="vX_rel bin centres, m/s (default -5,5,11)")
+        q.add_argument("--ax", type=_axis_arg("ax"), default=DEFAULT_OUT_AX, metavar="LO,HI,N",
+                       help="opponent a_X outcomes, m/s^2 (default -4,4,9)")
+        q.add_argument("--ay", type=_axis_arg("ay"), default=DEFAULT_OUT_AY, metavar="LO,HI,N",
+                       help="opponent a_Y outcomes for the lkv role, m/s^2 (default -1.5,1.5,5)")
+
     b = sub.add_parser("build-tpm", help="build a transition probability model (eq. 1) from driving data",
                        description="Extract confirmed lane changes with their target-lane follower from driving "
                                    "data and count the opponent's accelerations into a TPM file.")
     b.add_argument("--role", choices=("lkv", "lcv"), required=True,
                    help="whose model: lkv = the LKV's model of the LCV's (a_X, a_Y); lcv = the LCV's model of the LKV's a_X")
-    b.add_argument("--ngsim", nargs="+", default=[], metavar="FILE",
-                   help="NGSIM trajectory files (raw .txt, 18-column CSV or the 25-column data.transportation.gov export)")
-    b.add_argument("--commonroad", nargs="+", default=[], metavar="FILE_OR_DIR",
-                   help="CommonRoad scenario XML files (2020a/2018b) or folders of them")
-    b.add_argument("--bag", nargs="+", default=[], metavar="DIR",
-                   help="bags recorded by this simulator's mcap_recorder (e.g. human-driven runs)")
+    sources(b)
     b.add_argument("--out", required=True, help="TPM file to write (.npz)")
-    b.add_argument("--step", type=float, default=0.5, help="time step of the MDP the TPM is for, s (default 0.5)")
-    b.add_argument("--x-rel", type=_axis_arg("x_rel"), default=DEFAULT_COND_AXES[0], metavar="LO,HI,N",
-                   help="X_rel bin centres, m (default -30,50,17)")
-    b.add_argument("--y-rel", type=_axis_arg("y_rel"), default=DEFAULT_COND_AXES[1], metavar="LO,HI,N",
-                   help="Y_rel bin centres, m (default -0.5,4.5,6)")
-    b.add_argument("--vx-rel", type=_axis_arg("vx_rel"), default=DEFAULT_COND_AXES[2], metavar="LO,HI,N",
-                   help="vX_rel bin centres, m/s (default -5,5,11)")
-    b.add_argument("--ax", type=_axis_arg("ax"), default=DEFAULT_OUT_AX, metavar="LO,HI,N",
-                   help="opponent a_X outcomes, m/s^2 (default -4,4,9)")
-    b.add_argument("--ay", type=_axis_arg("ay"), default=DEFAULT_OUT_AY, metavar="LO,HI,N",
-                   help="opponent a_Y outcomes for the lkv role, m/s^2 (default -1.5,1.5,5)")
+    tpm_axes(b)
     b.add_argument("--kappa", type=float, default=Smoothing.kappa, help="pseudo-counts pulling a bin to its neighbourhood")
     b.add_argument("--kappa-nb", type=float, default=Smoothing.kappa_nb, help="pseudo-counts pulling a neighbourhood to the pooled data")
     b.add_argument("--sigma-bins", type=float, default=Smoothing.sigma_bins, help="neighbourhood Gaussian width, in bins")
     b.add_argument("--uniform-prior", type=float, default=Smoothing.uniform_prior,
                    help="pseudo-counts spread over all outcomes (0: never-seen accelerations keep probability 0)")
+    b.add_argument("--cv-folds", type=int, default=0, metavar="K",
+                   help="choose the smoothing by grouped K-fold cross-validation (as the shipped TPMs) instead of "
+                        "the --kappa ... options")
     b.add_argument("--smooth-window", type=float, default=ExtractSettings.smooth_window_s,
                    help="Savitzky-Golay window for speeds and accelerations, s (default 1.5)")
     b.set_defaults(func=_cmd_build_tpm)
+
+    v = sub.add_parser("validate-tpm", help="held-out (grouped K-fold) log-likelihood of TPMs against baselines",
+                       description="Grouped K-fold cross-validation of the opponent models: files that share traffic "
+                                   "stay in one fold; the held-out log-likelihood of the opponent's next action for "
+                                   "the pooled marginal, the unsmoothed frequencies, the previous smoothing and every "
+                                   "smoothing of a grid (the best is the one the shipped TPMs use).")
+    v.add_argument("--role", choices=("lkv", "lcv"), required=True, help="whose model (see build-tpm)")
+    sources(v, bags=False, default="; default: the shipped TPMs' sources in $LANE_CHANGE_DATA or ../shared/data")
+    v.add_argument("--folds", type=int, default=5, help="number of grouped folds (default 5)")
+    v.add_argument("--plot", metavar="PNG", help="write a calibration figure (predicted vs observed probability)")
+    v.add_argument("--json", metavar="FILE", help="write every score as JSON")
+    tpm_axes(v)
+    v.set_defaults(func=_cmd_validate_tpm)
 
     s = sub.add_parser("solve", help="solve an interaction MDP by policy iteration (eq. 8-9, 13-14)",
                        description="Solve the LKV or LCV MDP against its TPM and write the policy table.")

@@ -1,8 +1,9 @@
 """The models shipped with the project: default TPMs (derived from real NGSIM data), default MDP
 configurations, and default policies solved on first use and cached.
 
-The shipped TPMs are re-derived from the data by ``policy-tools defaults --check`` (exact comparison),
-or rewritten by ``policy-tools defaults --write``.
+The shipped TPMs are built from every usable real source in ``../shared/data`` (US-101 in both CommonRoad
+folders, I-80), each real lane change counted once, with the smoothing chosen by grouped cross-validation;
+``policy-tools defaults`` re-derives them and compares exactly (``--write`` rewrites them).
 """
 from __future__ import annotations
 
@@ -20,15 +21,26 @@ from .npzfile import sha256_of
 from .policy import Policy
 from .solver import policy_iteration
 from .sources import collect
-from .tpm import DEFAULT_COND_AXES, DEFAULT_OUT_AX, DEFAULT_OUT_AY, TPM, Axis, Smoothing, build
+from .data.tracks import DataError
+from .tpm import DEFAULT_COND_AXES, DEFAULT_OUT_AX, DEFAULT_OUT_AY, TPM, Axis, Samples, Smoothing, build
+from .validation import TpmAxes, cross_validate
 
 MODELS = Path(__file__).parent / "models"
 REPO = Path(__file__).resolve().parent.parent
 #: where the real data lies in this project's development layout (override with LANE_CHANGE_DATA)
 DEFAULT_DATA = REPO.parent / "shared" / "data"
-DEFAULT_SOURCES = {"commonroad": ["commonroad_ngsim"],
+#: every usable real source (the Peachtree excerpt is an arterial with 80 ft of road: its README calls it a
+#: parser fixture, not data for modelling)
+DEFAULT_SOURCES = {"commonroad": ["commonroad_ngsim", "commonroad_ngsim_extra"],
                    "ngsim": ["ngsim/i80_0400-0415_smoothed_0p5s_first-minute_entrants-before-20s.csv"]}
+#: not recorded traffic (``commonroad_ngsim/README.md``, "Excluded on purpose"): "critical" variants whose
+#: trajectories were edited by 0.1-2.5 m, and a scenario "optimized towards criticality"
+EXCLUDED = {"USA_US101-3_3_T-1.xml": "critical variant (commonroad-io test scenario), trajectories edited",
+            "USA_US101-3_5_T-1.xml": "critical variant, trajectories edited",
+            "USA_US101-6_2_T-1.xml": "critical variant, trajectories edited",
+            "USA_US101-32_1_T-1.xml": "optimized towards criticality"}
 STEP_S = 0.5  # the default MDPs' dt
+CV_FOLDS = 5  # grouped folds that choose the shipped TPMs' smoothing
 
 
 def data_dir() -> Path:
@@ -44,30 +56,58 @@ def config_path(role: str, character: str = "") -> Path:
 
 
 def build_tpm_from(role: str, ngsim: list[str], commonroad: list[str], step_s: float = STEP_S,
-                   settings: ExtractSettings = ExtractSettings(), smoothing: Smoothing = Smoothing(),
+                   settings: ExtractSettings = ExtractSettings(), smoothing: Smoothing | None = Smoothing(),
                    cond_axes: tuple[Axis, Axis, Axis] = DEFAULT_COND_AXES, out_ax: Axis = DEFAULT_OUT_AX,
-                   out_ay: Axis | None = None, root: Path | None = None, bags: list[str] = ()) -> TPM:
-    """Read the sources, extract interactions and build the role's TPM with full provenance."""
-    interactions, records = collect(ngsim, commonroad, settings, root, bags)
-    samples = tpm_samples(interactions, role, step_s)
+                   out_ay: Axis | None = None, root: Path | None = None, bags: list[str] = (),
+                   exclude: dict[str, str] | None = None, cv_folds: int = CV_FOLDS) -> TPM:
+    """Read the sources, extract the unique interactions and build the role's TPM with full provenance.
+    ``smoothing=None`` chooses it by grouped ``cv_folds``-fold cross-validation (recorded in the file)."""
+    col = collect(ngsim, commonroad, settings, root, bags, frozenset(exclude or ()))
+    per = [tpm_samples([it], role, step_s) for it in col.interactions]
+    samples = Samples.concat(per)
+    if len(samples) == 0:
+        raise DataError(no_samples_message(col, step_s))
+    out_ay = out_ay if out_ay is not None else (DEFAULT_OUT_AY if role == "lkv" else Axis("ay", 0.0, 0.0, 1))
     prov: dict[str, Any] = {
         "built_by": f"policy_tools {__version__}",
-        "sources": records,
-        "interactions": len(interactions),
+        "sources": col.records,
+        "interactions": len(col.interactions),
+        "interactions_by_folder": col.per_folder(),
+        "groups": len(set(col.groups)),
         "samples": len(samples),
         "step_s": step_s,
         "extraction": settings.to_dict(),
     }
-    return build(samples, role, cond_axes, out_ax, out_ay if out_ay is not None else (DEFAULT_OUT_AY if role == "lkv" else None),
-                 smoothing, prov)
+    if exclude:
+        prov["excluded"] = dict(exclude)
+    if smoothing is None:
+        v = cross_validate(per, col.groups, TpmAxes(role, tuple(cond_axes), out_ax, out_ay), cv_folds)
+        smoothing = v.chosen.smoothing
+        prov["smoothing_cv"] = v.to_dict()
+    return build(samples, role, cond_axes, out_ax, out_ay, smoothing, prov)
+
+
+def no_samples_message(col, step_s: float) -> str:
+    """Why a set of sources gave no TPM sample, naming the files and the step."""
+    files = ", ".join(r["file"] for r in col.records) or "no file"
+    if not col.interactions:
+        return (f"no TPM samples: the sources gave no confirmed lane change with a target-lane follower "
+                f"({files})")
+    return (f"no TPM samples: {len(col.interactions)} interactions, but none spans one step of --step {step_s} s "
+            f"at the data's time step (the step must be a multiple of the data's sampling period)")
+
+
+def default_sources(data: Path) -> tuple[list[str], list[str]]:
+    """(NGSIM files, CommonRoad folders) of the shipped TPMs in ``data``."""
+    return [str(data / p) for p in DEFAULT_SOURCES["ngsim"]], [str(data / p) for p in DEFAULT_SOURCES["commonroad"]]
 
 
 def derive_default_tpm(role: str, data: Path | None = None) -> TPM:
     data = data or data_dir()
     if not data.is_dir():
         raise FileNotFoundError(f"{data}: the NGSIM data folder is missing (set LANE_CHANGE_DATA)")
-    return build_tpm_from(role, [str(data / p) for p in DEFAULT_SOURCES["ngsim"]],
-                          [str(data / p) for p in DEFAULT_SOURCES["commonroad"]], root=data)
+    ngsim, commonroad = default_sources(data)
+    return build_tpm_from(role, ngsim, commonroad, root=data, exclude=EXCLUDED, smoothing=None)
 
 
 def check_defaults(data: Path | None = None) -> list[str]:
@@ -80,6 +120,9 @@ def check_defaults(data: Path | None = None) -> list[str]:
             a, b = getattr(fresh, name), getattr(shipped, name)
             if a.shape != b.shape or not np.allclose(a, b, rtol=0, atol=1e-12):
                 problems.append(f"{tpm_path(role).name}: array '{name}' differs from the re-derived TPM")
+        if fresh.smoothing != shipped.smoothing:
+            problems.append(f"{tpm_path(role).name}: smoothing {vars(shipped.smoothing)} differs from the re-derived "
+                            f"{vars(fresh.smoothing)}")
         fs = {s["file"]: s["sha256"] for s in fresh.provenance["sources"]}
         ss = {s["file"]: s["sha256"] for s in shipped.provenance.get("sources", [])}
         if fs != ss:

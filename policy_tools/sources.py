@@ -1,12 +1,16 @@
-"""From driving-data files to TPM samples, with the provenance that goes into a TPM file."""
+"""From driving-data files to unique lane-change interactions, with the provenance that goes into a TPM
+file and the file groups that cross-validation splits on."""
 from __future__ import annotations
 
 import logging
+from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from .data.bag import bag_files, read_bag_scene
 from .data.commonroad import read_commonroad
+from .data.dedup import Candidate, deduplicate, file_groups, fingerprint
 from .data.interactions import ExtractSettings, Interaction, extract_interactions
 from .data.ngsim import read_ngsim
 from .data.tracks import DataError
@@ -15,12 +19,13 @@ from .npzfile import sha256_of
 log = logging.getLogger(__name__)
 
 
-def expand_commonroad(paths: list[str]) -> list[Path]:
-    """Files as given, and the ``*.xml`` files of directories (sorted)."""
+def expand_commonroad(paths: list[str], exclude: frozenset[str] = frozenset()) -> list[Path]:
+    """Files as given, and the ``*.xml`` files of directories (sorted, recursively; names in ``exclude``
+    left out)."""
     out = []
     for p in map(Path, paths):
         if p.is_dir():
-            files = sorted(p.glob("*.xml"))
+            files = sorted(f for f in p.rglob("*.xml") if f.name not in exclude)
             if not files:
                 raise DataError(f"{p}: directory holds no CommonRoad *.xml file")
             out += files
@@ -29,25 +34,63 @@ def expand_commonroad(paths: list[str]) -> list[Path]:
     return out
 
 
+@dataclass
+class Collection:
+    """Unique interactions of a set of files, each with the group (shared traffic) of its file."""
+
+    interactions: list[Interaction]
+    groups: list[int]  # group of each interaction's file
+    records: list[dict[str, Any]]  # one provenance record per file
+
+    def per_folder(self) -> dict[str, dict[str, int]]:
+        """Interactions found and duplicates dropped, per folder of the files."""
+        out: dict[str, Counter] = {}
+        for r in self.records:
+            c = out.setdefault(str(Path(r["file"]).parent), Counter())
+            c["files"] += 1
+            c["found"] += r["interactions"]
+            c["duplicates"] += r["duplicates"]
+            c["unique"] += r["interactions"] - r["duplicates"]
+        return {k: dict(v) for k, v in out.items()}
+
+
 def collect(ngsim: list[str], commonroad: list[str], settings: ExtractSettings = ExtractSettings(),
-            root: Path | None = None, bags: list[str] = ()) -> tuple[list[Interaction], list[dict[str, Any]]]:
-    """Read every source, extract interactions; returns them and one provenance record per file
-    (per bag: the bag folder, with the sha256 of its .mcap files)."""
-    interactions: list[Interaction] = []
-    records = []
-    jobs = ([("ngsim", Path(p)) for p in ngsim] + [("commonroad", p) for p in expand_commonroad(commonroad)]
+            root: Path | None = None, bags: list[str] = (), exclude: frozenset[str] = frozenset()) -> Collection:
+    """Read every source, extract interactions and drop the copies of one real lane change seen in
+    several files (see :mod:`policy_tools.data.dedup`)."""
+    jobs = ([("ngsim", Path(p)) for p in ngsim] + [("commonroad", p) for p in expand_commonroad(commonroad, exclude)]
             + [("bag", Path(p)) for p in bags])
-    for kind, path in jobs:
+    cands: list[Candidate] = []
+    records: list[dict[str, Any]] = []
+    file_prints = []
+    for i, (kind, path) in enumerate(jobs):
         if kind == "bag":
             scene, report = read_bag_scene(path)
             fmt, digest = "rosbag2/mcap", ",".join(sha256_of(f) for f in bag_files(path))
         else:
             scene, report = read_ngsim(path) if kind == "ngsim" else read_commonroad(path)
-            fmt, digest = (kind if kind == "commonroad" else f"ngsim/{scene.layout}"), sha256_of(path)
+            fmt = f"commonroad/{scene.version}" if kind == "commonroad" else f"ngsim/{scene.layout}"
+            digest = sha256_of(path)
+        prints = {vid: fingerprint(tr, scene.dt) for vid, tr in scene.tracks.items()}
+        file_prints.append(prints)
         found, counts = extract_interactions(scene, settings)
-        interactions += found
-        name = str(path.relative_to(root)) if root and path.is_relative_to(root) else path.name
-        records.append({"file": name, "format": fmt, "sha256": digest, "rows": report.rows, "rows_used": report.used,
-                        "skipped": dict(report.skipped), **counts})
+        cands += [Candidate(it, i, prints[it.lcv_id], digest) for it in found]
+        name = str(path.relative_to(root)) if root and path.is_relative_to(root) else str(path)
+        rec = {"file": name, "format": fmt, "sha256": digest, "rows": report.rows, "rows_used": report.used,
+               "skipped": dict(report.skipped), **counts}
+        if getattr(scene, "scale", 1.0) != 1.0:
+            rec["position_scale"] = round(scene.scale, 6)
+        records.append(rec)
         log.info("%s: %s", name, counts)
-    return interactions, records
+    groups = file_groups(file_prints, [r["sha256"] for r in records])
+    kept, copy_of = deduplicate(cands)
+    for r, g in zip(records, groups):
+        r["group"] = g
+        r["duplicates"] = 0
+    for i, j in copy_of.items():
+        rec = records[cands[i].file_index]
+        rec["duplicates"] += 1
+        rec.setdefault("duplicate_of", []).append(
+            f"{cands[i].interaction.lcv_id}@{cands[i].interaction.t_cross:.1f}s = "
+            f"{records[cands[j].file_index]['file']} {cands[j].interaction.lcv_id}@{cands[j].interaction.t_cross:.1f}s")
+    return Collection([cands[i].interaction for i in kept], [groups[cands[i].file_index] for i in kept], records)

@@ -171,19 +171,31 @@ def build(
         raise ValueError("the LCV's TPM models the LKV's a_X only: out_ay must be a single node")
     if len(samples) == 0:
         raise ValueError("no TPM samples: the sources gave no lane-change interaction")
-    bins = [nearest_index(a, v) for a, v in zip(cond_axes, (samples.x_rel, samples.y_rel, samples.vx_rel))]
+    counts = count(samples, role, cond_axes, out_ax, out_ay)
+    probs, n_nb = smooth(counts, smoothing)
+    return TPM(role, tuple(cond_axes), out_ax, out_ay, counts, probs, n_nb, smoothing, provenance or {})
+
+
+def outcome_weights(samples: Samples, role: str, out_ax: Axis, out_ay: Axis) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Each sample's observed acceleration split between its nearest outcome nodes (linear weights, so the
+    sample's mean is kept): a list of ``(a_X index, a_Y index, weight)`` arrays whose weights sum to 1."""
     ia0, wa1, _ = linear_weights(out_ax, samples.opp_ax)
     ib0, wb1, _ = linear_weights(out_ay, samples.opp_ay if role == "lkv" else np.zeros(len(samples)))
-    shape = tuple(a.n for a in cond_axes) + (out_ax.n, out_ay.n)
-    counts = np.zeros(shape)
+    out = []
     for ca in (0, 1):
         for cb in (0, 1):
             wt = (wa1 if ca else 1 - wa1) * (wb1 if cb else 1 - wb1)
-            ia = np.minimum(ia0 + ca, out_ax.n - 1)
-            ib = np.minimum(ib0 + cb, out_ay.n - 1)
-            np.add.at(counts, (bins[0], bins[1], bins[2], ia, ib), wt)
-    probs, n_nb = smooth(counts, smoothing)
-    return TPM(role, tuple(cond_axes), out_ax, out_ay, counts, probs, n_nb, smoothing, provenance or {})
+            out.append((np.minimum(ia0 + ca, out_ax.n - 1), np.minimum(ib0 + cb, out_ay.n - 1), wt))
+    return out
+
+
+def count(samples: Samples, role: str, cond_axes: tuple[Axis, Axis, Axis], out_ax: Axis, out_ay: Axis) -> np.ndarray:
+    """Soft sample counts per (conditioning bin, outcome): shape (nx, ny, nv, n_ax, n_ay)."""
+    bins = [nearest_index(a, v) for a, v in zip(cond_axes, (samples.x_rel, samples.y_rel, samples.vx_rel))]
+    counts = np.zeros(tuple(a.n for a in cond_axes) + (out_ax.n, out_ay.n))
+    for ia, ib, wt in outcome_weights(samples, role, out_ax, out_ay):
+        np.add.at(counts, (bins[0], bins[1], bins[2], ia, ib), wt)
+    return counts
 
 
 def smooth(counts: np.ndarray, s: Smoothing) -> tuple[np.ndarray, np.ndarray]:

@@ -1,20 +1,23 @@
-"""CommonRoad scenario XML (2020a and 2018b) through the ``commonroad-io`` library.
+"""CommonRoad scenario XML: 2020a and 2018b through the ``commonroad-io`` library, 2017a and 2018a by
+:mod:`.commonroad_legacy`.
 
 Every dynamic obstacle becomes a track; each state is assigned to the lanelet polygon that contains it
 (the lane label is the lanelet id).  Lanelets are neighbours when one is the other's same-direction
 left/right adjacent, also through a predecessor or successor; the same lane continues through up to
 three predecessor/successor hops.  A lane's road frame is the arc length along its chained centreline
-(s) and the signed offset to the left of it (d).
+(s) and the signed offset to the left of it (d), in metres: positions of the releases that shrink them are scaled back (:func:`position_scale`).
 """
 from __future__ import annotations
 
 import logging
+import re
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .commonroad_legacy import LEGACY_VERSIONS, ObstacleStates, parse_root, read_legacy
 from .tracks import DataError, ReadReport, VehicleTrack, split_at_gaps
 
 HOPS = 3
@@ -56,6 +59,9 @@ class CommonRoadScene:
     dt: float
     tracks: dict[str, VehicleTrack]
     network: object = field(repr=False)
+    version: str = ""  # the file's commonRoadVersion
+    #: file units -> metres (1 except in the releases that shrink positions; see :func:`position_scale`)
+    scale: float = 1.0
 
     def _lanelet(self, lid: int):
         return self.network.find_lanelet_by_id(lid)
@@ -120,16 +126,23 @@ class CommonRoadScene:
         verts = [self._lanelet(lid).center_vertices for lid in self._chain(lane)]
         v = np.concatenate(verts)
         keep = np.concatenate([[True], np.linalg.norm(np.diff(v, axis=0), axis=1) > 1e-6])
-        return polyline_frame(v[keep])
+        project, k = polyline_frame(v[keep]), self.scale
+        if k == 1.0:
+            return project
+        return lambda x, y: tuple(c * k for c in project(x, y))
 
 
-def read_commonroad(path: str | Path) -> tuple[CommonRoadScene, ReadReport]:
-    """Read a CommonRoad scenario's recorded vehicles with their lanelets."""
+def _header_version(path: Path) -> str:
+    """The ``commonRoadVersion`` attribute of the root element (from the file's first bytes)."""
+    head = path.read_bytes()[:4096].decode("utf-8", "replace")
+    m = re.search(r'commonRoadVersion="([^"]*)"', head)
+    return m.group(1) if m else ""
+
+
+def _read_with_commonroad_io(path: Path):
+    """(lanelet network, dt, dynamic obstacles) of a 2018b / 2020a file."""
     from commonroad.common.file_reader import CommonRoadFileReader
 
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: no such CommonRoad file")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -138,29 +151,61 @@ def read_commonroad(path: str | Path) -> tuple[CommonRoadScene, ReadReport]:
     except Exception as exc:  # commonroad-io raises many types for malformed XML
         raise DataError(f"{path}: not a readable CommonRoad scenario ({type(exc).__name__}: {exc})") from None
     dt = float(scenario.dt)
-    report = ReadReport(str(path))
-    net = scenario.lanelet_network
-    tracks: dict[str, VehicleTrack] = {}
+    obstacles = []
     for ob in scenario.dynamic_obstacles:
         states = [ob.initial_state]
         if ob.prediction is not None and hasattr(ob.prediction, "trajectory"):
             states += list(ob.prediction.trajectory.state_list)
-        report.rows += len(states)
-        t = np.array([s.time_step * dt for s in states], float)
-        xy = np.array([s.position for s in states], float)
-        ok = np.all(np.isfinite(xy), axis=1)
+        shape = ob.obstacle_shape
+        obstacles.append(ObstacleStates(
+            ob.obstacle_id, np.array([s.time_step * dt for s in states], float),
+            np.array([s.position for s in states], float).reshape(-1, 2),
+            np.array([getattr(s, "velocity", np.nan) for s in states], float),
+            float(getattr(shape, "length", 4.5)), float(getattr(shape, "width", 1.8))))
+    return scenario.lanelet_network, dt, obstacles
+
+
+def position_scale(obstacles: list[ObstacleStates], dt: float) -> float:
+    """Factor that turns the file's positions into metres: the median, over moving tracks, of the integral
+    of the recorded speed over the path length.  1 unless that differs from 1 by more than 1 % (the older
+    CommonRoad releases shrink positions by about 2.5 %, not speeds)."""
+    ratios = []
+    for o in obstacles:
+        if len(o.t) < 20 or not np.all(np.isfinite(o.v)) or np.mean(o.v) < 2.0 or np.any(np.diff(o.t) > 1.5 * dt):
+            continue
+        path = np.linalg.norm(np.diff(o.xy, axis=0), axis=1).sum()
+        travelled = np.sum((o.v[1:] + o.v[:-1]) / 2 * np.diff(o.t))
+        ratios.append(travelled / path)
+    k = float(np.median(ratios)) if ratios else 1.0
+    return k if abs(k - 1.0) > 0.01 else 1.0
+
+
+def read_commonroad(path: str | Path) -> tuple[CommonRoadScene, ReadReport]:
+    """Read a CommonRoad scenario's recorded vehicles with their lanelets (2017a and 2018a by this
+    project's reader, 2018b and 2020a through ``commonroad-io``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: no such CommonRoad file")
+    version = _header_version(path)
+    if version in LEGACY_VERSIONS:
+        net, dt, obstacles = read_legacy(path, parse_root(path))
+    else:
+        net, dt, obstacles = _read_with_commonroad_io(path)
+    report = ReadReport(str(path))
+    scale = position_scale(obstacles, dt)
+    tracks: dict[str, VehicleTrack] = {}
+    for ob in obstacles:
+        report.rows += len(ob.t)
+        ok = np.all(np.isfinite(ob.xy), axis=1)
         for _ in range(int((~ok).sum())):
             report.skip("states with a non-finite position", f"obstacle {ob.obstacle_id}")
-        t, xy = t[ok], xy[ok]
-        order = np.argsort(t, kind="stable")
-        t, xy = t[order], xy[order]
+        order = np.argsort(ob.t[ok], kind="stable")
+        t, xy, v = ob.t[ok][order], ob.xy[ok][order], ob.v[ok][order]
         found = net.find_lanelet_by_position(list(xy)) if len(xy) else []
         lane = np.array([ids[0] if ids else -1 for ids in found], int)
-        shape = ob.obstacle_shape
         for n, sl in enumerate(split_at_gaps(t, dt)):
             vid = str(ob.obstacle_id) if n == 0 else f"{ob.obstacle_id}#{n}"
-            tracks[vid] = VehicleTrack(vid, t[sl], xy[sl, 0], xy[sl, 1], lane[sl],
-                                       float(getattr(shape, "length", 4.5)), float(getattr(shape, "width", 1.8)))
+            tracks[vid] = VehicleTrack(vid, t[sl], xy[sl, 0], xy[sl, 1], lane[sl], ob.length, ob.width, v[sl])
             report.used += sl.stop - sl.start
     report.log()
-    return CommonRoadScene(str(path), dt, tracks, net), report
+    return CommonRoadScene(str(path), dt, tracks, net, version, scale), report

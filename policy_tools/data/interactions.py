@@ -64,6 +64,7 @@ class Interaction:
     t_cross: float
     lcv: Kinematics
     lkv: Kinematics
+    lengths: tuple[float, float] = (4.5, 4.5)  # m, (LCV, LKV)
 
     @property
     def side(self) -> int:
@@ -177,7 +178,8 @@ def extract_interactions(scene: Scene, s: ExtractSettings = ExtractSettings()) -
             kin.append(Kinematics(tr.t[sel], px[sel], py[sel], vx[sel], vy[sel], ax[sel], ay[sel]))
         if len(kin[0].t) != len(kin[1].t) or not np.allclose(kin[0].t, kin[1].t, atol=1e-6):
             continue
-        out.append(Interaction(scene.source, lc.vid, fid, lc.from_lane, lc.to_lane, lc.t_cross, kin[0], kin[1]))
+        out.append(Interaction(scene.source, lc.vid, fid, lc.from_lane, lc.to_lane, lc.t_cross, kin[0], kin[1],
+                               (lcv.length, lkv.length)))
         counts["interactions"] += 1
     return out, counts
 

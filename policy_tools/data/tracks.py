@@ -58,6 +58,7 @@ class VehicleTrack:
     lane: np.ndarray  # integer lane label per sample (-1: none)
     length: float = 4.5
     width: float = 1.8
+    v: np.ndarray | None = None  # m/s, the recorded speed where the source has one (identifies a vehicle across files)
 
     def __len__(self) -> int:
         return len(self.t)
