@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 from pathlib import Path
@@ -146,6 +147,8 @@ def _cmd_defaults(a: argparse.Namespace) -> int:
             t = d.derive_default_tpm(role, data)
             t.save(d.tpm_path(role))
             print(f"wrote {d.tpm_path(role)} ({t.provenance['interactions']} interactions, {t.provenance['samples']} samples)")
+        d.HUMAN_REFERENCE.write_text(json.dumps(d.derive_human_reference(data), indent=1) + "\n")
+        print(f"wrote {d.HUMAN_REFERENCE}")
         return 0
     problems = d.check_defaults(data)
     for p in problems:
@@ -158,6 +161,18 @@ def _cmd_evaluate(a: argparse.Namespace) -> int:
     from sim_bridge.evaluation.cli import run_evaluate
 
     return run_evaluate(a)
+
+
+def _cmd_replay(a: argparse.Namespace) -> int:
+    from sim_bridge.evaluation.cli import run_replay
+
+    return run_replay(a)
+
+
+def _cmd_calibrate(a: argparse.Namespace) -> int:
+    from sim_bridge.evaluation.cli import run_calibrate
+
+    return run_calibrate(a)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -247,14 +262,20 @@ def parser() -> argparse.ArgumentParser:
     d.add_argument("--write", action="store_true", help="rewrite the shipped TPMs instead of checking them")
     d.set_defaults(func=_cmd_defaults)
 
-    e = sub.add_parser("evaluate", help="Monte Carlo evaluation of decision-maker pairs (the paper's Table III)")
     try:
-        from sim_bridge.evaluation.cli import add_arguments
+        from sim_bridge.evaluation import cli as ev
     except ImportError:  # the simulation core is not installed
-        add_arguments = None
-    if add_arguments:
-        add_arguments(e)
+        ev = None
+    e = sub.add_parser("evaluate", help="Monte Carlo evaluation of decision-maker pairs (the paper's Table III)")
+    r = sub.add_parser("replay", help="replay real interactions with a model driving one vehicle, against the human")
+    c = sub.add_parser("calibrate", help="choose the SDP safety and comfort weights on real drivers (held-out folds)")
+    if ev:
+        ev.add_arguments(e)
+        ev.add_replay_arguments(r)
+        ev.add_calibrate_arguments(c)
     e.set_defaults(func=_cmd_evaluate)
+    r.set_defaults(func=_cmd_replay)
+    c.set_defaults(func=_cmd_calibrate)
     return p
 
 

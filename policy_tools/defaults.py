@@ -8,7 +8,9 @@ folders, I-80), each real lane change counted once, with the smoothing chosen by
 from __future__ import annotations
 
 import hashlib
+import json
 import os
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -16,12 +18,12 @@ import numpy as np
 
 from . import __version__
 from .data.interactions import ExtractSettings, tpm_samples
+from .data.tracks import DataError
 from .mdp import MDPConfig
 from .npzfile import sha256_of
 from .policy import Policy
 from .solver import policy_iteration
-from .sources import collect
-from .data.tracks import DataError
+from .sources import Collection, collect
 from .tpm import DEFAULT_COND_AXES, DEFAULT_OUT_AX, DEFAULT_OUT_AY, TPM, Axis, Samples, Smoothing, build
 from .validation import TpmAxes, cross_validate
 
@@ -47,6 +49,9 @@ def data_dir() -> Path:
     return Path(os.environ.get("LANE_CHANGE_DATA", DEFAULT_DATA))
 
 
+HUMAN_REFERENCE = MODELS / "human_reference.json"
+
+
 def tpm_path(role: str) -> Path:
     return MODELS / f"{role}_tpm.npz"
 
@@ -62,7 +67,7 @@ def build_tpm_from(role: str, ngsim: list[str], commonroad: list[str], step_s: f
                    exclude: dict[str, str] | None = None, cv_folds: int = CV_FOLDS) -> TPM:
     """Read the sources, extract the unique interactions and build the role's TPM with full provenance.
     ``smoothing=None`` chooses it by grouped ``cv_folds``-fold cross-validation (recorded in the file)."""
-    col = collect(ngsim, commonroad, settings, root, bags, frozenset(exclude or ()))
+    col = _collection(tuple(ngsim), tuple(commonroad), settings, root, tuple(bags), frozenset(exclude or ()))
     per = [tpm_samples([it], role, step_s) for it in col.interactions]
     samples = Samples.concat(per)
     if len(samples) == 0:
@@ -85,6 +90,13 @@ def build_tpm_from(role: str, ngsim: list[str], commonroad: list[str], step_s: f
         smoothing = v.chosen.smoothing
         prov["smoothing_cv"] = v.to_dict()
     return build(samples, role, cond_axes, out_ax, out_ay, smoothing, prov)
+
+
+@lru_cache(maxsize=4)
+def _collection(ngsim: tuple[str, ...], commonroad: tuple[str, ...], settings: ExtractSettings, root: Path | None,
+                bags: tuple[str, ...], exclude: frozenset[str]) -> Collection:
+    """The sources' unique interactions (kept for the next role or the human reference in this process)."""
+    return collect(list(ngsim), list(commonroad), settings, root, list(bags), exclude)
 
 
 def no_samples_message(col, step_s: float) -> str:
@@ -110,6 +122,28 @@ def derive_default_tpm(role: str, data: Path | None = None) -> TPM:
     return build_tpm_from(role, ngsim, commonroad, root=data, exclude=EXCLUDED, smoothing=None)
 
 
+def derive_human_reference(data: Path | None = None) -> dict[str, Any]:
+    """The NGSIM humans' merges (gap at the lane-line crossing, smallest time headway after it) over every
+    unique interaction of the shipped TPMs' sources: the reference of the evaluation's human-likeness."""
+    from sim_bridge.evaluation.replay import cases_from
+
+    data = data or data_dir()
+    ngsim, commonroad = default_sources(data)
+    col = _collection(tuple(ngsim), tuple(commonroad), ExtractSettings(), data, (), frozenset(EXCLUDED))
+    cases = cases_from(col.interactions, col.groups, data)
+    return {"built_by": f"policy_tools {__version__}",
+            "definition": "gap: bumper gap along the target lane (front vehicle's rear to the follower's front) at the "
+                          "LCV's first sample in the target lane; thw: the smallest gap / follower speed from then to "
+                          "the end of the recorded window (at most 4 s)",
+            "sources": [{"file": r["file"], "sha256": r["sha256"]} for r in col.records],
+            "interactions": [{"interaction": c.key, **c.human()} for c in cases]}
+
+
+def load_human_reference() -> dict[str, np.ndarray]:
+    ref = json.loads(HUMAN_REFERENCE.read_text())
+    return {k: np.array([r[k] for r in ref["interactions"]], float) for k in ("gap", "thw")}
+
+
 def check_defaults(data: Path | None = None) -> list[str]:
     """Re-derive the shipped TPMs; returns a list of differences (empty when they match)."""
     problems = []
@@ -127,6 +161,8 @@ def check_defaults(data: Path | None = None) -> list[str]:
         ss = {s["file"]: s["sha256"] for s in shipped.provenance.get("sources", [])}
         if fs != ss:
             problems.append(f"{tpm_path(role).name}: source files or their sha256 differ from the data folder")
+    if json.loads(HUMAN_REFERENCE.read_text())["interactions"] != derive_human_reference(data)["interactions"]:
+        problems.append(f"{HUMAN_REFERENCE.name}: differs from the re-derived human reference")
     return problems
 
 
@@ -151,4 +187,32 @@ def default_policy(role: str, character: str = "", progress: bool = True) -> Pat
     if not out.is_file():
         cfg = MDPConfig.load(cfg_file)
         solve_to_policy(cfg, TPM.load(tpm_path(role)), tpm_path(role), progress).save(out)
+    return out
+
+
+def tpm_digest(tpm: TPM) -> str:
+    """A content hash of a TPM: its axes, smoothing and arrays (not its provenance)."""
+    h = hashlib.sha256()
+    h.update(json.dumps({"role": tpm.role, "axes": [a.to_list() for a in (*tpm.cond_axes, tpm.out_ax, tpm.out_ay)],
+                         "smoothing": vars(tpm.smoothing)}, sort_keys=True).encode())
+    for arr in (tpm.counts, tpm.probs, tpm.n_nb):
+        h.update(np.ascontiguousarray(arr, np.float64).tobytes())
+    return h.hexdigest()
+
+
+def cached_policy(cfg: MDPConfig, tpm: TPM, progress: bool = False) -> Path:
+    """The policy of ``cfg`` against ``tpm``, solved once and kept in the cache under a name made of the
+    hash of both (so a finished solve is never repeated)."""
+    t_key = tpm_digest(tpm)
+    key = hashlib.sha256((json.dumps(cfg.to_dict(), sort_keys=True) + t_key + __version__).encode()).hexdigest()[:16]
+    out = cache_dir() / f"{cfg.name or cfg.role}-{key}.npz"
+    if not out.is_file():
+        tpm_file = cache_dir() / f"tpm-{t_key[:16]}.npz"
+        if not tpm_file.is_file():
+            tpm_file.parent.mkdir(parents=True, exist_ok=True)
+            tpm.save(tpm_file)
+        pol = solve_to_policy(cfg, tpm, tpm_file, progress)
+        tmp = out.with_suffix(".tmp.npz")
+        pol.save(tmp)
+        tmp.replace(out)
     return out

@@ -249,3 +249,15 @@ def plot_calibration(v: Validation, png) -> None:
     fig.tight_layout()
     fig.savefig(png, dpi=110)
     plt.close(fig)
+
+
+def fold_tpms(per_interaction: list[Samples], fold: np.ndarray, shipped: TPM) -> dict[int, TPM]:
+    """For each fold, the TPM of the other folds' samples, with the shipped TPM's axes and smoothing."""
+    from .tpm import build
+
+    out = {}
+    for f in sorted(set(int(x) for x in fold)):
+        train = Samples.concat([s for s, fi in zip(per_interaction, fold) if fi != f])
+        out[f] = build(train, shipped.role, shipped.cond_axes, shipped.out_ax, shipped.out_ay, shipped.smoothing,
+                       {"fold": f, "note": "training folds of a grouped cross-validation"})
+    return out

@@ -6,7 +6,10 @@
 * time to collision: bumper-to-bumper longitudinal gap over the closing speed while the footprints
   overlap laterally; infinite when not closing;
 * jerk: finite difference of the applied longitudinal acceleration at the simulation dt (its extremes
-  scale with dt, so every jerk figure is reported with its dt).
+  scale with dt, so every jerk figure is reported with its dt);
+* human-likeness of a merge (the same function for simulated runs and for recorded NGSIM drivers): the
+  bumper gap along the road (front vehicle's rear to the follower's front) when the LCV's centre crosses
+  the lane line, and the smallest time headway (that gap over the follower's speed) from then on.
 """
 from __future__ import annotations
 
@@ -125,3 +128,27 @@ def mean_ci(values: np.ndarray, z: float = 1.959964) -> tuple[float, float, floa
     m = float(v.mean())
     h = z * float(v.std(ddof=1)) / math.sqrt(len(v)) if len(v) > 1 else 0.0
     return (m, m - h, m + h)
+
+
+def bumper_gap(x_lcv, x_lkv, length_lcv: float = LENGTH, length_lkv: float = LENGTH):
+    """Gap from the front vehicle's rear to the follower's front along the road, and whether the LCV leads."""
+    x_lcv, x_lkv = np.asarray(x_lcv, float), np.asarray(x_lkv, float)
+    lead = x_lcv >= x_lkv
+    gap = np.abs(x_lcv - x_lkv) - (length_lcv + length_lkv) / 2
+    return gap, lead
+
+
+def merge_headways(x_lcv, vx_lcv, x_lkv, vx_lkv, i_cross: int, length_lcv: float = LENGTH,
+                   length_lkv: float = LENGTH) -> tuple[float, float]:
+    """(bumper gap at sample ``i_cross``, smallest time headway from ``i_cross`` on): the headway is the gap
+    over the follower's speed (whichever vehicle is behind at that sample)."""
+    gap, lead = bumper_gap(x_lcv[i_cross:], x_lkv[i_cross:], length_lcv, length_lkv)
+    v_follow = np.where(lead, np.asarray(vx_lkv, float)[i_cross:], np.asarray(vx_lcv, float)[i_cross:])
+    thw = np.maximum(gap, 0.0) / np.maximum(v_follow, 0.1)
+    return float(gap[0]), float(thw.min())
+
+
+def crossing_index(y_lcv, line_y: float) -> int | None:
+    """First sample at which the LCV's centre is on the far side of the lane line (it starts above it)."""
+    below = np.flatnonzero(np.asarray(y_lcv, float) <= line_y)
+    return int(below[0]) if len(below) else None

@@ -155,6 +155,11 @@ def summarize(trace: Trace, meta: dict[str, Any]) -> dict[str, Any]:
     m: dict[str, Any] = {"dt": cfg.dt, "min_distance": metrics.min_distance(A["x"], A["y"], A["yaw"], B["x"], B["y"], B["yaw"]),
                          "min_ttc": float(np.min(ttc)),
                          "mean_distance": float(centre.mean())}
+    i_cross = metrics.crossing_index(B["y"], cfg.lane_width / 2)
+    gap, thw = (metrics.merge_headways(B["x"], B["vx"], A["x"], A["vx"], i_cross) if i_cross is not None
+                else (math.nan, math.nan))
+    m |= {"crossing_time": float(t[i_cross]) if i_cross is not None else None, "gap_at_crossing": gap,
+          "min_thw_after_crossing": thw}
     for role, S in (("lkv", A), ("lcv", B)):
         j = metrics.jerk(S["ax"][1:], cfg.dt)  # from the first applied acceleration (t=0 has none)
         m[f"{role}_mean_speed"] = float(S["vx"].mean())
@@ -173,7 +178,7 @@ def summarize(trace: Trace, meta: dict[str, Any]) -> dict[str, Any]:
         "end_reason": trace.end_reason,
         "duration": float(t[-1]) if len(t) else 0.0,
         "steps": len(t),
-        "metrics": {k: (None if isinstance(v, float) and math.isinf(v) else v) for k, v in m.items()},
+        "metrics": {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in m.items()},
         "final": final,
         "scenario": {k: v for k, v in asdict(cfg).items() if k != "noise"} | {"noise": asdict(cfg.noise)},
     }

@@ -121,4 +121,17 @@ def aggregate(lkv: str, lcv: str, condition: str, runs: list[dict[str, Any]]) ->
     lct = [r["lane_change_time"] for r in runs if r["lane_change_time"] is not None]
     row["lane_change_time"] = float(np.mean(lct)) if lct else float("nan")
     row["dt"] = runs[0]["metrics"]["dt"]
+    row |= merge_statistics(M["gap_at_crossing"], M["min_thw_after_crossing"])
     return row
+
+
+def merge_statistics(gap: np.ndarray, thw: np.ndarray) -> dict[str, float]:
+    """Gap at the lane-line crossing and smallest post-crossing time headway over the runs that crossed:
+    median, 5th percentile, share of headways under 0.5 s."""
+    ok = np.isfinite(gap) & np.isfinite(thw)
+    g, h = gap[ok], thw[ok]
+    nan = float("nan")
+    return {"crossed_rate": float(ok.mean()) if len(ok) else nan,
+            "gap_median": float(np.median(g)) if len(g) else nan, "gap_p5": float(np.percentile(g, 5)) if len(g) else nan,
+            "thw_median": float(np.median(h)) if len(h) else nan, "thw_p5": float(np.percentile(h, 5)) if len(h) else nan,
+            "thw_under_0_5": float(np.mean(h < 0.5)) if len(h) else nan}

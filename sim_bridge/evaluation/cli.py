@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from policy_tools.defaults import load_human_reference
+
 from ..core.scenario import CONDITIONS, ScenarioConfig
 from . import report
 from .batch import LCV_CHOICES, LKV_CHOICES, aggregate, run_batch, run_one
@@ -68,6 +70,7 @@ def run_evaluate(a: argparse.Namespace) -> int:
     results = run_batch(a.pairs, a.conditions, a.runs, a.seed, cfg, workers=a.workers or None)
     wall = time.perf_counter() - t0
     rows = [aggregate(lkv, lcv, cond, runs) for (lkv, lcv, cond), runs in results.items()]
+    ks = human_ks(results, rows)
     report.write_csv(rows, out / "results.csv")
     (out / "table3.md").write_text(report.table3(rows))
     (out / "timing.json").write_text(json.dumps({"runs": a.runs * len(rows), "wall_s": wall,
@@ -78,9 +81,30 @@ def run_evaluate(a: argparse.Namespace) -> int:
             report.write_summary(runs[0], out / "runs" / name)
     if not a.no_figures:
         _figures(a, results, rows, cfg, out)
+        nominal = {f"{lkv}/{lcv}": runs for (lkv, lcv, cond), runs in results.items() if cond == "nominal"}
+        if nominal:
+            report.plot_human_likeness(nominal, load_human_reference(), ks, out / "human_likeness.png")
     print(report.table3(rows))
     print(f"{a.runs * len(rows)} runs in {wall:.1f} s; wrote {out}/results.csv, {out}/table3.md")
     return 0
+
+
+def human_ks(results, rows) -> dict[str, tuple[float, float]]:
+    """Two-sample Kolmogorov-Smirnov statistics of each pair's gaps and headways against the NGSIM
+    humans' (set in ``rows`` as gap_ks / thw_ks); returns them per nominal pair."""
+    from scipy.stats import ks_2samp
+
+    human = load_human_reference()
+    out = {}
+    for row, ((lkv, lcv, cond), runs) in zip(rows, results.items()):
+        d = []
+        for key, hk in (("gap_at_crossing", "gap"), ("min_thw_after_crossing", "thw")):
+            v = [r["metrics"][key] for r in runs if r["metrics"].get(key) is not None]
+            d.append(float(ks_2samp(v, human[hk]).statistic) if v else float("nan"))
+        row["gap_ks"], row["thw_ks"] = d
+        if cond == "nominal":
+            out[f"{lkv}/{lcv}"] = (d[0], d[1])
+    return out
 
 
 def _figures(a, results, rows, cfg: ScenarioConfig, out: Path) -> None:
@@ -125,3 +149,144 @@ def _sweeps(a, cfg: ScenarioConfig, out: Path) -> None:
                          "v": np.mean([r["trace"][role]["vx"][:n] - r["trace"][role]["vx"][0] for r in runs], axis=0)
                          + np.mean([r["trace"][role]["vx"][0] for r in runs])}
         report.plot_sweep(curves, role, out / f"sweep_{weight}.png", weight)
+
+
+# ---- replay and calibrate: the models against real drivers ------------------------------------------
+
+DEFAULT_MODELS = {"lkv": "constant,idm,sdp,sdp:conservative,sdp:aggressive",
+                  "lcv": "constant,gt,sdp,sdp:conservative,sdp:aggressive"}
+
+
+def add_human_arguments(p: argparse.ArgumentParser) -> None:
+    """Options shared by replay and calibrate: role, sources, folds, output."""
+    p.add_argument("--role", choices=("lkv", "lcv"), required=True, help="which vehicle the models drive")
+    p.add_argument("--ngsim", nargs="+", default=[], metavar="FILE", help="NGSIM files (default: the shipped TPMs' sources)")
+    p.add_argument("--commonroad", nargs="+", default=[], metavar="FILE_OR_DIR",
+                   help="CommonRoad files or folders (default: the shipped TPMs' sources)")
+    p.add_argument("--folds", type=int, default=5,
+                   help="grouped folds: each SDP policy is solved against a TPM of the other folds (default 5)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+
+
+def add_replay_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = ("Replay every real lane-change interaction with a model driving one vehicle from its recorded "
+                     "start while the other follows its recording; compare with the human (replay.csv, summary.md, "
+                     "replay.png).")
+    add_human_arguments(p)
+    p.add_argument("--driver", default="",
+                   help="comma-separated models: constant, idm (LKV), gt (LCV), sdp[:character|:FILE.npz] "
+                        f"(default: {DEFAULT_MODELS['lkv']} / {DEFAULT_MODELS['lcv']})")
+
+
+def _human_data(a: argparse.Namespace):
+    """The unique real interactions as replay cases, their TPM samples, folds and the shipped TPM."""
+    from policy_tools.cli import _sources
+    from policy_tools.data.interactions import ExtractSettings, tpm_samples
+    from policy_tools.defaults import STEP_S, tpm_path
+    from policy_tools.sources import collect
+    from policy_tools.tpm import TPM
+    from policy_tools.validation import assign_folds
+
+    from .replay import cases_from
+
+    ngsim, commonroad, exclude, root = _sources(a)
+    col = collect(ngsim, commonroad, ExtractSettings(), root, (), frozenset(exclude))
+    cases = cases_from(col.interactions, col.groups, root)
+    per = [tpm_samples([it], a.role, STEP_S) for it in col.interactions]
+    fold = assign_folds(col.groups, a.folds)
+    return cases, per, fold, TPM.load(tpm_path(a.role))
+
+
+def _sdp_policies(role: str, arg: str, per, fold, shipped, progress: bool = True) -> dict[int, object]:
+    from policy_tools import load_policy
+    from policy_tools.defaults import cached_policy, config_path
+    from policy_tools.mdp import MDPConfig
+    from policy_tools.validation import fold_tpms
+
+    if arg.endswith(".npz"):
+        return {-1: load_policy(arg)}
+    cfg = MDPConfig.load(config_path(role, arg))
+    tpms = fold_tpms(per, fold, shipped)
+    from .calibration import solve_all
+
+    files = solve_all([(cfg, tpms[f]) for f in sorted(tpms)], workers=1, progress=progress)
+    return {f: load_policy(p) for f, p in zip(sorted(tpms), files)}
+
+
+def run_replay(a: argparse.Namespace) -> int:
+    from . import replay as rp
+
+    cases, per, fold, shipped = _human_data(a)
+    names = [m.strip() for m in (a.driver or DEFAULT_MODELS[a.role]).split(",") if m.strip()]
+    models = {}
+    for name in names:
+        kind, _, arg = name.partition(":")
+        models[name] = (rp.sdp(a.role, _sdp_policies(a.role, arg, per, fold, shipped)) if kind == "sdp"
+                        else rp.baseline(a.role, name))
+    a.out.mkdir(parents=True, exist_ok=True)
+    rows, trajs = [], {}
+    for name, make in models.items():
+        trajs[name] = [rp.drive(c, a.role, make(int(f))) for c, f in zip(cases, fold)]
+        rows += [{"model": name, "fold": int(f), **rp.score(c, a.role, tr)} for c, f, tr in zip(cases, fold, trajs[name])]
+    rp.write_csv(rows, a.out / "replay.csv")
+    note = (f"{len(cases)} unique interactions in {len(set(c.group for c in cases))} groups of files, {a.folds} grouped "
+            f"folds; each SDP policy was solved against a TPM built from the other folds (held out).")
+    text = rp.summary_markdown(rp.summarize(rows), rows, a.role, note)
+    (a.out / "summary.md").write_text(text)
+    rp.plot_cases(cases, a.role, trajs, a.out / "replay.png")
+    print(text)
+    print(f"wrote {a.out}/replay.csv, {a.out}/summary.md, {a.out}/replay.png")
+    return 0
+
+
+def add_calibrate_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = ("Choose the SDP safety and comfort weights that minimise the replay error (position RMSE) on "
+                     "training folds and report it on held-out folds, beside the hand-picked defaults and the "
+                     "baselines (calibration.json, calibration.md, <role>_calibrated.yaml).")
+    add_human_arguments(p)
+    p.add_argument("--safety-scale", default="1,0.25,0.0625,0.015625",
+                   help="factors on both safety weights (a smaller factor is a larger safety cost; default 1,1/4,1/16,1/64)")
+    p.add_argument("--comfort", default="0.05,0.2",
+                   help="comfort weights to try (alpha_comf; beta_comf_x and beta_comf_y alike) (default 0.05,0.2)")
+    p.add_argument("--workers", type=int, default=2, help="solver processes sharing the cores (default 2)")
+
+
+def run_calibrate(a: argparse.Namespace) -> int:
+    import yaml
+
+    from policy_tools.defaults import config_path
+    from policy_tools.validation import fold_tpms
+
+    from . import replay as rp
+    from .calibration import calibrate
+
+    try:
+        scales = [float(v) for v in a.safety_scale.split(",")]
+        comforts = [float(v) for v in a.comfort.split(",")]
+    except ValueError:
+        raise SystemExit(f"calibrate: --safety-scale {a.safety_scale!r} / --comfort {a.comfort!r}: comma-separated numbers") from None
+    cases, per, fold, shipped = _human_data(a)
+    res = calibrate(cases, fold, a.role, fold_tpms(per, fold, shipped), scales, comforts, a.workers)
+    base = {name: float(np.mean([rp.score(c, a.role, rp.drive(c, a.role, rp.baseline(a.role, name)(0)))["rmse_x"]
+                                 for c in cases])) for name in ("constant", "idm" if a.role == "lkv" else "gt")}
+    res["baselines_error"] = base
+    a.out.mkdir(parents=True, exist_ok=True)
+    (a.out / "calibration.json").write_text(json.dumps(res, indent=2))
+    cfg = yaml.safe_load(config_path(a.role).read_text())
+    cfg["weights"].update(res["final_weights"])
+    (a.out / f"{a.role}_calibrated.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
+    lines = [f"# Calibration of the {a.role.upper()} SDP weights to {len(cases)} real interactions", "",
+             f"{len(res['candidates'])} candidates x {len(res['folds'])} folds = {res['solves']} solves in "
+             f"{res['solve_wall_s']:.0f} s ({a.workers} workers); the whole calibration {res['wall_s']:.0f} s.", "",
+             "| model | held-out position RMSE [m] |", "|---|---|",
+             f"| calibrated (chosen on the training folds of each fold) | {res['selection_held_out_error']:.2f} |"]
+    for c, e in zip(res["candidates"], res["held_out_error_by_candidate"]):
+        tag = " (the hand-picked default)" if c["label"] == res["default"] else ""
+        lines.append(f"| SDP {c['label']}{tag} | {e:.2f} |")
+    lines += [f"| {k} | {v:.2f} |" for k, v in base.items()]
+    lines += ["", f"Chosen per fold: {', '.join(res['chosen_per_fold'])}.  Proposed weights (lowest training error "
+              f"averaged over the folds): {res['final']['label']} -> {res['final_weights']}."]
+    (a.out / "calibration.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    print(f"wrote {a.out}/calibration.json, calibration.md, {a.role}_calibrated.yaml")
+    return 0

@@ -14,7 +14,8 @@ COLUMNS = ("lkv", "lcv", "condition", "runs", "collisions", "collision_rate", "c
            "lkv_mean_speed", "lcv_mean_speed", "lkv_jerk_min", "lkv_jerk_max", "lcv_jerk_min", "lcv_jerk_max",
            "lkv_jerk_rms", "lcv_jerk_rms", "mean_distance", "lane_change_rate", "dt",
            "lkv_mean_speed_ci_low", "lkv_mean_speed_ci_high", "lcv_mean_speed_ci_low", "lcv_mean_speed_ci_high",
-           "mean_distance_ci_low", "mean_distance_ci_high", "min_distance", "lane_change_time")
+           "mean_distance_ci_low", "mean_distance_ci_high", "min_distance", "lane_change_time",
+           "crossed_rate", "gap_median", "gap_p5", "thw_median", "thw_p5", "thw_under_0_5", "gap_ks", "thw_ks")
 
 # the paper's Table III and Figs. 12-13 (collision rates in %, nominal unless noted)
 PAPER = {
@@ -49,6 +50,9 @@ def table3(rows: list[dict[str, Any]]) -> str:
                                            f"{100 * r['collision_ci_high']:.1f})" for r in rows]],
         ["Average of distance [m]", *[f(r["mean_distance"]) for r in rows]],
         ["Lane change completed [%]", *[f"{100 * r['lane_change_rate']:.1f}" for r in rows]],
+        ["Gap at the lane-line crossing [m], median (p5)", *[f"{f(r['gap_median'], 1)} ({f(r['gap_p5'], 1)})" for r in rows]],
+        ["Smallest time headway after it [s], median (p5)", *[f"{f(r['thw_median'])} ({f(r['thw_p5'])})" for r in rows]],
+        ["Runs with that headway under 0.5 s [%]", *[f(100 * r["thw_under_0_5"], 1) for r in rows]],
         ["Runs", *[str(r["runs"]) for r in rows]],
     ]
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -129,6 +133,33 @@ def plot_safety_comfort(rows: list[dict[str, Any]], jerks: dict[str, dict[str, n
     b.set_xticks([p for p, _ in ticks], [s for _, s in ticks], fontsize=7)
     b.set_ylabel("per-run min / max longitudinal jerk [m/s³]")
     b.set_title(f"(b) comfort (nominal, dt = {rows[0]['dt']} s)")
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
+def plot_human_likeness(runs: dict[str, list[dict[str, Any]]], human: dict[str, np.ndarray],
+                        ks: dict[str, tuple[float, float]], png: Path) -> None:
+    """Distributions (empirical CDFs) of the gap at the crossing and of the smallest post-crossing headway
+    for each pair, over the NGSIM humans' (two-sample Kolmogorov-Smirnov statistic D in the legend)."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for ax, key, label in ((axes[0], "gap_at_crossing", "gap at the lane-line crossing [m]"),
+                           (axes[1], "min_thw_after_crossing", "smallest time headway after the crossing [s]")):
+        hk = "gap" if key == "gap_at_crossing" else "thw"
+        h = np.sort(human[hk])
+        ax.step(h, np.arange(1, len(h) + 1) / len(h), "k-", lw=2.5, where="post", label=f"NGSIM humans (n = {len(h)})")
+        for i, (pair, rs) in enumerate(runs.items()):
+            v = np.sort([r["metrics"][key] for r in rs if r["metrics"].get(key) is not None])
+            if len(v):
+                d = ks[pair][0 if hk == "gap" else 1]
+                ax.step(v, np.arange(1, len(v) + 1) / len(v), where="post", lw=1.3, label=f"{pair} (D = {d:.2f})")
+        if hk == "thw":
+            ax.axvline(0.5, color="0.6", ls=":", lw=1)
+        ax.set_xlabel(label)
+        ax.set_ylabel("share of runs")
+        ax.legend(fontsize=7, loc="lower right")
+    fig.suptitle("Human-likeness of the merges (nominal runs)")
     fig.tight_layout()
     fig.savefig(png, dpi=110)
     plt.close(fig)
