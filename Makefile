@@ -9,7 +9,7 @@ export NUMBA_CACHE_DIR ?= $(CURDIR)/.cache/numba
 # solved default policies are cached here (policy_tools.defaults)
 export LANE_CHANGE_CACHE ?= $(CURDIR)/.cache/policies
 
-.PHONY: venv demo test bench tpms check-tpms clean
+.PHONY: venv demo test docker-test bench tpms check-tpms clean
 
 venv: $(STAMP)
 $(STAMP): pyproject.toml
@@ -23,6 +23,11 @@ demo: venv
 
 test: venv
 	$(BIN)/python -m pytest -q
+
+# Build the pip image on a private Docker engine and run it: one run and the compose set-up, checked against
+# the in-process core (docker/docker_test.sh; as root; prints a SKIP line and passes where no engine can start).
+docker-test: venv
+	bash docker/docker_test.sh
 
 bench: venv
 	$(BIN)/python -m benchmarks.run
