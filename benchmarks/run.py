@@ -6,7 +6,10 @@ measured in the same run (no timing is asserted anywhere).
 2. the fast solver against the straightforward reference implementation and against pymdptoolbox's
    PolicyIteration on grids they can hold, checking that the policies agree;
 3. one policy query (nearest and linear) against scipy's RegularGridInterpolator;
-4. the Monte Carlo evaluation: runs per second for one test pair and for the whole Table III.
+4. the Monte Carlo evaluation: runs per second for one test pair and for the whole Table III;
+5. a calibration of the SDP weights on real drivers, with one and two solver processes;
+6. the execution layer: the evaluation on the process pool and on a Dask LocalCluster, sweep solves per
+   minute with one and two Dask workers.
 """
 from __future__ import annotations
 
@@ -233,6 +236,76 @@ def bench_bag_writer(lines: list[str]) -> None:
     print("\n".join(lines[-4:-1]), flush=True)
 
 
+def bench_calibration(lines: list[str]) -> None:
+    """A calibration of the LCV weights on the real interactions (2 candidates x 5 folds = 10 solves, none
+    cached): wall time with 1 and with 2 solver processes."""
+    import argparse
+    import tempfile
+
+    from sim_bridge.evaluation.calibration import calibrate
+    from sim_bridge.evaluation.cli import _human_data
+    from policy_tools.validation import fold_tpms
+
+    a = argparse.Namespace(role="lcv", ngsim=[], commonroad=[], folds=5)
+    cases, per, fold, shipped = _human_data(a)
+    tpms = fold_tpms(per, fold, shipped)
+    lines += ["## Calibration (LCV weights, real interactions, 2 candidates x 5 folds, nothing cached)", "",
+              "| solver processes | solves | wall s | solves per minute | ratio to 1 process |", "|---|---|---|---|---|"]
+    base = None
+    for workers in (1, 2):
+        with tempfile.TemporaryDirectory() as cache:
+            os.environ["LANE_CHANGE_CACHE"] = cache
+            r = calibrate(cases, fold, "lcv", tpms, [1.0, 0.25], [0.05], workers, progress=False)
+        base = base or r["wall_s"]
+        lines.append(f"| {workers} | {r['solves']} | {r['wall_s']:.0f} | {60 * r['solves'] / r['wall_s']:.1f} | "
+                     f"{base / r['wall_s']:.2f} |")
+        print(lines[-1], flush=True)
+    lines.append("")
+
+
+def bench_dask(lines: list[str]) -> None:
+    """The execution layer: evaluation runs per second on the local process pool and on a Dask
+    LocalCluster (same jobs, same results), and sweep solves per minute with 1 and 2 Dask workers."""
+    import tempfile
+
+    import yaml
+
+    from policy_tools.zoo import sweep
+    from sim_bridge.evaluation.batch import run_batch
+
+    pairs, conds, runs = [("sdp", "sdp"), ("idm", "gt")], ["nominal", "harsh"], 1000
+    run_batch(pairs, ["nominal"], 4, 0, progress=False)  # policies resolved and compiled
+    lines += ["## Execution layer: process pool vs Dask", "",
+              "| job | runs (or solves) | wall s | per second (per minute) | ratio to the pool |", "|---|---|---|---|---|"]
+    rate = {}
+    for name, sched in (("process pool, 2 processes", None), ("Dask LocalCluster, 2 workers (incl. start-up)", "local")):
+        t = time.perf_counter()
+        res = run_batch(pairs, conds, runs, 0, workers=2, progress=False, scheduler=sched)
+        wall = time.perf_counter() - t
+        rate[name] = 4 * runs / wall
+        lines.append(f"| evaluation, {name} | {4 * runs} | {wall:.1f} | {rate[name]:.0f} runs/s | "
+                     f"{rate[name] / next(iter(rate.values())):.2f} |")
+        print(lines[-1], flush=True)
+    # solves: a sweep of 4 LKV characters on a 100k-state grid, nothing cached
+    cfg = {"name": "lkv", "role": "lkv", "dt": 0.5, "gamma": 0.95,
+           "grid": {"x_rel": [-30.0, 30.0, 16], "y_rel": [-0.5, 4.5, 6], "vx_rel": [-4.0, 4.0, 17],
+                    "vy_rel": [-1.5, 1.5, 9], "v_int": [-6.0, 6.0, 7]}, "actions": {"ax": [-4.0, 4.0, 9]},
+           "weights": {"alpha_safe_x": 0.01, "alpha_safe_y": 0.0625, "alpha_comf": 0.05, "alpha_int": 0.02, "alpha_agg": 0.0}}
+    base = None
+    for workers in (1, 2):
+        with tempfile.TemporaryDirectory() as d:
+            (Path(d) / "lkv.yaml").write_text(yaml.safe_dump(cfg))
+            t = time.perf_counter()
+            sweep(["lkv"], {"lkv": [-0.02, -0.01, 0.01, 0.02]}, {}, Path(d) / "zoo", "local", workers, False,
+                  {"lkv": Path(d) / "lkv.yaml"})
+            wall = time.perf_counter() - t
+        base = base or wall
+        lines.append(f"| sweep, Dask LocalCluster, {workers} worker(s) | 4 solves | {wall:.1f} | "
+                     f"{4 * 60 / wall:.1f} solves/min | {base / wall:.2f} (to 1 worker) |")
+        print(lines[-1], flush=True)
+    lines.append("")
+
+
 def _full_length_seed() -> int:
     from sim_bridge.core.scenario import ScenarioConfig
     from sim_bridge.evaluation.batch import run_one
@@ -244,7 +317,8 @@ def main(argv: list[str] | None = None) -> int:
     """Run every benchmark, or those named on the command line (e.g. ``ros bag_writer``)."""
     names = sys.argv[1:] if argv is None else argv
     lines = ["# Benchmarks", "", f"Measured {time.strftime('%Y-%m-%d')} on {os.cpu_count()} cores.", ""]
-    for bench in (bench_default_solves, bench_baselines, bench_lookup, bench_evaluation, bench_ros, bench_bag_writer):
+    for bench in (bench_default_solves, bench_baselines, bench_lookup, bench_evaluation, bench_calibration, bench_dask,
+                  bench_ros, bench_bag_writer):
         if not names or bench.__name__.removeprefix("bench_") in names:
             bench(lines)
     OUT.write_text("\n".join(lines) + "\n")

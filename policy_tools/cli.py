@@ -12,7 +12,9 @@ from .data.interactions import ExtractSettings
 from .data.tracks import DataError
 from .grid import Axis
 from .mdp import ConfigError, MDPConfig
+from .execution import SchedulerError
 from .npzfile import ModelFileError
+from .zoo import ZooError
 from .tpm import DEFAULT_COND_AXES, DEFAULT_OUT_AX, DEFAULT_OUT_AY, TPM, Smoothing
 
 
@@ -163,6 +165,41 @@ def _cmd_evaluate(a: argparse.Namespace) -> int:
     return run_evaluate(a)
 
 
+def _floats(text: str, option: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise SystemExit(f"policy-tools: {option} {text!r}: expected comma-separated numbers "
+                         f"(a leading minus needs {option}=-0.01,0)") from None
+
+
+def _cmd_sweep(a: argparse.Namespace) -> int:
+    from .execution import check_scheduler
+    from .zoo import sweep
+
+    roles = [r.strip() for r in a.role.split(",")]
+    bad = [r for r in roles if r not in ("lkv", "lcv")]
+    if bad:
+        raise SystemExit(f"policy-tools sweep: --role {a.role!r}: roles are lkv and lcv")
+    weights = {}
+    for item in filter(None, (a.weights or "").split(",")):
+        k, _, v = item.partition("=")
+        weights[k.strip()] = _floats(v, f"--weights {k}")[0] if v else None
+        if weights[k.strip()] is None:
+            raise SystemExit(f"policy-tools sweep: --weights {item!r}: expected name=value")
+    check_scheduler(a.scheduler)
+    chars = {"lkv": _floats(a.alpha_agg, "--alpha-agg") if a.alpha_agg else [],
+             "lcv": _floats(a.beta_agg, "--beta-agg") if a.beta_agg else []}
+    entries = sweep(roles, chars, weights, a.out, a.scheduler, a.workers or None, progress=not a.quiet,
+                    configs={"lkv": a.lkv_config, "lcv": a.lcv_config})
+    print(f"{a.out}/index.json: {len(entries)} policies")
+    for e in entries:
+        agg = "alpha_agg" if e["role"] == "lkv" else "beta_agg"
+        print(f"  {e['file']}: {e['role'].upper()} {agg}={e['weights'][agg]:g}, converged {e['converged']} in "
+              f"{e['iterations']} iterations ({e['wall_s']:.1f} s); select it with sdp:{a.out}@{agg}={e['weights'][agg]:g}")
+    return 0
+
+
 def _cmd_replay(a: argparse.Namespace) -> int:
     from sim_bridge.evaluation.cli import run_replay
 
@@ -262,6 +299,24 @@ def parser() -> argparse.ArgumentParser:
     d.add_argument("--write", action="store_true", help="rewrite the shipped TPMs instead of checking them")
     d.set_defaults(func=_cmd_defaults)
 
+    w = sub.add_parser("sweep", help="the policy zoo: solve every driver character once (resumable, parallel, Dask)",
+                       description="Solve the default MDP of each role for every value of its character weight; each "
+                                   "policy is named by the hash of its MDP and TPM, so finished ones are never solved "
+                                   "again; ZOO/index.json lists them.  Select one with sdp:ZOO@alpha_agg=0.01.")
+    w.add_argument("--role", default="lkv,lcv", help="comma-separated roles (default lkv,lcv)")
+    w.add_argument("--alpha-agg", default="", help="LKV character weights, e.g. --alpha-agg=-0.02,-0.01,0,0.01,0.02")
+    w.add_argument("--beta-agg", default="", help="LCV character weights, e.g. --beta-agg=-0.02,-0.01,0,0.01,0.02")
+    w.add_argument("--weights", default="", help="other weights for every policy, e.g. alpha_comf=0.1,beta_comf_x=0.1")
+    w.add_argument("--out", type=Path, required=True, help="the zoo folder")
+    w.add_argument("--lkv-config", type=Path, help="the LKV's base MDP configuration (default: the shipped lkv.yaml)")
+    w.add_argument("--lcv-config", type=Path, help="the LCV's base MDP configuration (default: the shipped lcv.yaml)")
+    w.add_argument("--scheduler", default=None,
+                   help="where to solve: the local process pool (default), 'local' (a Dask LocalCluster) or "
+                        "tcp://HOST:PORT (a running Dask scheduler)")
+    w.add_argument("--workers", type=int, default=0, help="processes of the local pool or LocalCluster (default: 2)")
+    w.add_argument("--quiet", action="store_true", help="no progress bar")
+    w.set_defaults(func=_cmd_sweep)
+
     try:
         from sim_bridge.evaluation import cli as ev
     except ImportError:  # the simulation core is not installed
@@ -284,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
     try:
         return int(args.func(args) or 0)
-    except (DataError, ConfigError, ModelFileError, FileNotFoundError) as exc:
+    except (DataError, ConfigError, ModelFileError, FileNotFoundError, SchedulerError, ZooError) as exc:
         print(f"policy-tools {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

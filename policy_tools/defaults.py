@@ -170,11 +170,17 @@ def cache_dir() -> Path:
     return Path(os.environ.get("LANE_CHANGE_CACHE", Path.home() / ".cache" / "lane_change_sim"))
 
 
-def solve_to_policy(cfg: MDPConfig, tpm: TPM, tpm_file: Path | str, progress: bool = True) -> Policy:
+def solve_policy(cfg: MDPConfig, tpm: TPM, digest: str, tpm_sha256: str = "", tpm_name: str = "",
+                 progress: bool = True) -> Policy:
+    """Solve ``cfg`` against ``tpm``; the policy records the TPM's content hash (and file sha256 and name)."""
     result = policy_iteration(cfg, tpm, progress=progress)
-    meta = {"tpm_sha256": sha256_of(tpm_file), "tpm_file": Path(tpm_file).name, "solver": result.report,
+    meta = {"tpm_sha256": tpm_sha256, "tpm_file": tpm_name, "tpm_digest": digest, "solver": result.report,
             "built_by": f"policy_tools {__version__}"}
     return Policy(cfg, result.policy, result.value, meta)
+
+
+def solve_to_policy(cfg: MDPConfig, tpm: TPM, tpm_file: Path | str, progress: bool = True) -> Policy:
+    return solve_policy(cfg, tpm, tpm_digest(tpm), sha256_of(tpm_file), Path(tpm_file).name, progress)
 
 
 def default_policy(role: str, character: str = "", progress: bool = True) -> Path:
@@ -190,6 +196,18 @@ def default_policy(role: str, character: str = "", progress: bool = True) -> Pat
     return out
 
 
+def resolve_policy(role: str, spec: str) -> Path:
+    """A policy file from a driver's policy option: a ``.npz`` file, a zoo selector ``ZOO@key=value`` or
+    a default character ('' neutral, 'aggressive', 'conservative'; solved and cached on first use)."""
+    from .zoo import is_selector, select
+
+    if spec.endswith(".npz"):
+        return Path(spec)
+    if is_selector(spec):
+        return select(spec, role)
+    return default_policy(role, spec, progress=False)
+
+
 def tpm_digest(tpm: TPM) -> str:
     """A content hash of a TPM: its axes, smoothing and arrays (not its provenance)."""
     h = hashlib.sha256()
@@ -203,16 +221,6 @@ def tpm_digest(tpm: TPM) -> str:
 def cached_policy(cfg: MDPConfig, tpm: TPM, progress: bool = False) -> Path:
     """The policy of ``cfg`` against ``tpm``, solved once and kept in the cache under a name made of the
     hash of both (so a finished solve is never repeated)."""
-    t_key = tpm_digest(tpm)
-    key = hashlib.sha256((json.dumps(cfg.to_dict(), sort_keys=True) + t_key + __version__).encode()).hexdigest()[:16]
-    out = cache_dir() / f"{cfg.name or cfg.role}-{key}.npz"
-    if not out.is_file():
-        tpm_file = cache_dir() / f"tpm-{t_key[:16]}.npz"
-        if not tpm_file.is_file():
-            tpm_file.parent.mkdir(parents=True, exist_ok=True)
-            tpm.save(tpm_file)
-        pol = solve_to_policy(cfg, tpm, tpm_file, progress)
-        tmp = out.with_suffix(".tmp.npz")
-        pol.save(tmp)
-        tmp.replace(out)
-    return out
+    from .zoo import Job, solve_many
+
+    return solve_many([Job(cfg, tpm)], cache_dir(), workers=1, progress=progress)[0]

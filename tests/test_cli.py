@@ -20,7 +20,7 @@ def run(*args: str) -> subprocess.CompletedProcess:
 def test_every_option_has_help():
     p = parser()
     sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
-    assert {"build-tpm", "solve", "inspect", "defaults", "evaluate"} <= set(sub.choices)
+    assert {"build-tpm", "solve", "inspect", "defaults", "evaluate", "validate-tpm", "replay", "calibrate"} <= set(sub.choices)
     for name, sp in sub.choices.items():
         for act in sp._actions:
             if act.option_strings and act.dest != "help":

@@ -144,3 +144,35 @@ def test_evaluate_reports_human_likeness(tmp_path):
     ks = human_ks({("idm", "gt", "nominal"): runs}, [row])
     assert row["gap_ks"] == pytest.approx(ks_2samp(gaps, load_human_reference()["gap"]).statistic)
     assert ks["idm/gt"][1] == row["thw_ks"]
+
+
+def test_calibration_selects_on_training_folds_and_scores_held_out(tmp_path, monkeypatch):
+    """Two candidates x two folds on a small MDP: the reported errors are the replay errors of the cached
+    policies, recomputed here independently; each fold's choice minimises its training error."""
+    from conftest import small_config
+
+    from policy_tools.defaults import cached_policy
+    from policy_tools.mdp import MDPConfig
+    from policy_tools.tpm import build
+    from sim_bridge.evaluation.calibration import Candidate, calibrate, candidate_config, replay_errors
+
+    monkeypatch.setenv("LANE_CHANGE_CACHE", str(tmp_path / "cache"))
+    base = MDPConfig.from_dict(small_config("lkv"))
+    cases = [_case(a) for a in (-1.0, -0.5, 0.0, 0.5)]
+    fold = np.array([0, 0, 1, 1])
+    samples = _synthetic(4, 30)
+    tpms = {f: build(Samples.concat([s for s, fi in zip(samples, fold) if fi != f]), "lkv") for f in (0, 1)}
+    res = calibrate(cases, fold, "lkv", tpms, [1.0, 0.0625], [0.05], workers=1, progress=False, base=base)
+    assert res["solves"] == 4 and res["default"] == "safety x1, comfort 0.05"
+    train = np.zeros((2, 2))
+    held = np.zeros((2, 4))
+    for ci, c in enumerate((Candidate(1.0, 0.05), Candidate(0.0625, 0.05))):
+        for f in (0, 1):
+            e = replay_errors(cases, "lkv", cached_policy(candidate_config("lkv", c, base), tpms[f]))
+            train[ci, f] = e[fold != f].mean()
+            held[ci, fold == f] = e[fold == f]
+    np.testing.assert_allclose(res["train_error"], train)
+    np.testing.assert_allclose(res["held_out_error_by_candidate"], held.mean(axis=1))
+    pick = train.argmin(axis=0)
+    assert res["selection_held_out_error"] == pytest.approx(np.mean([held[pick[f], i] for i, f in enumerate(fold)]))
+    assert res["final"]["safety_scale"] == (1.0, 0.0625)[int(train.mean(axis=1).argmin())]

@@ -37,6 +37,16 @@ def test_shipped_tpms_are_distributions_with_provenance():
         # every bin keeps its own and its neighbourhood's effective sample count
         assert t.n_own.sum() == pytest.approx(t.provenance["samples"])
         assert np.all(t.n_nb >= 0)
+        # every real lane change counted once, with the counts per folder; the smoothing chosen by grouped CV
+        by = t.provenance["interactions_by_folder"]
+        assert sum(c["unique"] for c in by.values()) == t.provenance["interactions"]
+        assert by["commonroad_ngsim_extra/2017a"]["duplicates"] > 0
+        cv = t.provenance["smoothing_cv"]
+        assert cv["chosen"]["smoothing"] == vars(t.smoothing)
+        assert cv["chosen"]["mean_loglik"] > cv["baselines"]["unsmoothed"]["mean_loglik"]
+        assert cv["chosen"]["mean_loglik"] >= cv["baselines"]["pooled"]["mean_loglik"]
+        assert set(t.provenance["excluded"]) == {"USA_US101-3_3_T-1.xml", "USA_US101-3_5_T-1.xml",
+                                                 "USA_US101-6_2_T-1.xml", "USA_US101-32_1_T-1.xml"}
 
 
 def test_shipped_tpms_rederive_exactly(data_dir):

@@ -23,8 +23,9 @@ options:
   --input keyboard|joystick  how the person drives (default keyboard: teleop_keyboard in this terminal;
                            joystick: teleop_joystick on /joy, fed by joy_publisher unless --no-joy-publisher)
   --no-joy-publisher       /joy comes from elsewhere (the ROS joy driver: ros2 run joy joy_node)
-  --lkv-policy P           SDP policy for the LKV: a .npz file or a character (aggressive, conservative)
-  --lcv-policy P           SDP policy for the LCV
+  --lkv-policy P           SDP policy for the LKV: a .npz file, a character (aggressive, conservative) or a
+                           zoo selector ZOO@alpha_agg=0.01 (a policy of policy-tools sweep --out ZOO)
+  --lcv-policy P           SDP policy for the LCV (the same forms; ZOO@beta_agg=...)
   --seed N                 initial conditions and sensing noise (default 0)
   --condition C            nominal (default) or harsh
   --out DIR                the run's bag folder, which must not exist yet (default bags/LKV-LCV-SEED-TIME)
@@ -137,9 +138,16 @@ stop_all() {
 trap 'stop_all; exit 130' INT TERM HUP
 
 COMMON=(-p "dt:=$DT")
+abs_policy() {  # a relative policy file or zoo folder, made absolute (the nodes may run elsewhere)
+  case "$1" in
+    /*|"") printf '%s' "$1" ;;
+    *.npz|*@*) printf '%s/%s' "$PWD" "$1" ;;
+    *) printf '%s' "$1" ;;
+  esac
+}
 driver_args() {  # role kind policy
   local a=(-r "__ns:=/$1" "${COMMON[@]}" -p "decision_dt:=$DECISION_DT")
-  [ "$2" = sdp ] && [ -n "$3" ] && a+=(-p "policy:=$3")
+  [ "$2" = sdp ] && [ -n "$3" ] && a+=(-p "policy:=$(abs_policy "$3")")
   printf '%s\n' "${a[@]}"
 }
 want() { [ "$ONLY" = all ] || [[ ",$ONLY," == *",$1,"* ]]; }

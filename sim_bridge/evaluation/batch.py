@@ -1,13 +1,12 @@
 """Monte Carlo evaluation of decision-maker pairs (the paper's Sec. IV-C, Tables II-III).
 
 Every pair and condition runs the same seeds.  Drivers are named ``sdp`` (optionally ``sdp:aggressive``
-or ``sdp:conservative``, or ``sdp:/path/policy.npz``), ``idm`` (LKV), ``gt`` (LCV) and
-``scripted:conservative|aggressive|constant``.  Runs are spread over worker processes.
+or ``sdp:conservative``, ``sdp:/path/policy.npz`` or a zoo selector ``sdp:ZOO@alpha_agg=0.01``),
+``idm`` (LKV), ``gt`` (LCV) and ``scripted:conservative|aggressive|constant``.  Runs are spread over
+worker processes or a Dask cluster (:mod:`policy_tools.execution`).
 """
 from __future__ import annotations
 
-import os
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from functools import lru_cache
 from typing import Any, Iterable
@@ -16,7 +15,8 @@ import numpy as np
 from tqdm import tqdm
 
 from policy_tools import load_policy
-from policy_tools.defaults import default_policy
+from policy_tools.defaults import resolve_policy
+from policy_tools.execution import executor
 
 from ..core import metrics
 from ..core.drivers import GtDriver, IdmDriver, ScriptedDriver, SdpDriver
@@ -28,9 +28,7 @@ LCV_CHOICES = ("gt", "sdp", "scripted")
 
 @lru_cache(maxsize=16)
 def _policy(role: str, spec: str):
-    if spec.endswith(".npz"):
-        return load_policy(spec)
-    return load_policy(default_policy(role, spec, progress=False))
+    return load_policy(resolve_policy(role, spec))
 
 
 def make_driver(role: str, name: str, lookup: str = "linear"):
@@ -60,42 +58,52 @@ def run_one(lkv: str, lcv: str, seed: int, cfg: ScenarioConfig, keep_trace: bool
     return out
 
 
-def _chunk(args: tuple[str, str, list[int], ScenarioConfig]) -> list[dict[str, Any]]:
-    lkv, lcv, seeds, cfg = args
-    return [run_one(lkv, lcv, s, cfg) for s in seeds]
+def resolve(role: str, name: str) -> str:
+    """The driver name with an SDP character resolved to its policy file (solved now if needed), so that
+    worker processes, here or on other machines, only load files."""
+    kind, _, arg = name.partition(":")
+    if kind != "sdp" or arg.endswith(".npz"):
+        return name
+    return f"sdp:{resolve_policy(role, arg)}"
+
+
+def _chunk(args: tuple[str, str, str, str, list[int], ScenarioConfig]) -> list[dict[str, Any]]:
+    lkv, lcv, lkv_drv, lcv_drv, seeds, cfg = args
+    out = []
+    for s in seeds:
+        r = run_one(lkv_drv, lcv_drv, s, cfg)
+        r["models"] = {"lkv": lkv, "lcv": lcv}
+        out.append(r)
+    return out
 
 
 def run_batch(pairs: Iterable[tuple[str, str]], conditions: Iterable[str], runs: int, seed: int,
-              cfg: ScenarioConfig = ScenarioConfig(), workers: int | None = None, progress: bool = True
-              ) -> dict[tuple[str, str, str], list[dict[str, Any]]]:
-    """All runs of every (pair, condition); the same seeds ``seed .. seed + runs - 1`` for each."""
+              cfg: ScenarioConfig = ScenarioConfig(), workers: int | None = None, progress: bool = True,
+              scheduler: str | None = None) -> dict[tuple[str, str, str], list[dict[str, Any]]]:
+    """All runs of every (pair, condition); the same seeds ``seed .. seed + runs - 1`` for each, on the
+    local process pool or a Dask cluster (``scheduler``, see :mod:`policy_tools.execution`)."""
     pairs, conditions = list(pairs), list(conditions)
-    for lkv, lcv in pairs:  # resolve (and solve, if needed) the policies once, before forking
-        make_driver("lkv", lkv), make_driver("lcv", lcv)
-    workers = workers or min(2, os.cpu_count() or 1)
-    chunk = max(1, min(50, runs // (4 * workers) or 1))
-    jobs, keys = [], []
-    for lkv, lcv in pairs:
-        for cond in conditions:
-            c = replace(cfg, condition=cond)
-            for s0 in range(seed, seed + runs, chunk):
-                jobs.append((lkv, lcv, list(range(s0, min(s0 + chunk, seed + runs))), c))
-                keys.append((lkv, lcv, cond))
+    drivers = {}
+    for lkv, lcv in pairs:  # resolve (and solve, if needed) the policies once, before any worker starts
+        drivers[lkv, lcv] = (resolve("lkv", lkv), resolve("lcv", lcv))
+        make_driver("lkv", drivers[lkv, lcv][0]), make_driver("lcv", drivers[lkv, lcv][1])
     out: dict[tuple[str, str, str], list[dict[str, Any]]] = {(a, b, c): [] for a, b in pairs for c in conditions}
     bar = tqdm(total=len(pairs) * len(conditions) * runs, desc="evaluate", unit="run", disable=not progress)
-    if workers == 1:
-        results = map(_chunk, jobs)
-    else:
-        pool = ProcessPoolExecutor(workers)
-        results = pool.map(_chunk, jobs)
-    try:
-        for key, res in zip(keys, results):
-            out[key] += res
-            bar.update(len(res))
-    finally:
-        bar.close()
-        if workers != 1:
-            pool.shutdown()
+    with executor(scheduler, workers) as ex:
+        chunk = max(1, min(50, runs // (4 * ex.workers) or 1))
+        jobs, keys = [], []
+        for lkv, lcv in pairs:
+            for cond in conditions:
+                c = replace(cfg, condition=cond)
+                for s0 in range(seed, seed + runs, chunk):
+                    jobs.append((lkv, lcv, *drivers[lkv, lcv], list(range(s0, min(s0 + chunk, seed + runs))), c))
+                    keys.append((lkv, lcv, cond))
+        try:
+            for key, res in zip(keys, ex.map(_chunk, jobs)):
+                out[key] += res
+                bar.update(len(res))
+        finally:
+            bar.close()
     return out
 
 

@@ -18,12 +18,23 @@ from .batch import LCV_CHOICES, LKV_CHOICES, aggregate, run_batch, run_one
 DEFAULT_PAIRS = "idm/gt,idm/sdp,sdp/gt,sdp/sdp"
 
 
+def _split_pair(item: str) -> tuple[str, str] | None:
+    """LKV/LCV, where either may be a path (sdp:/p/x.npz, sdp:zoo/dir@alpha_agg=0): the split is at the
+    first '/' whose right side starts with an LCV decision-maker."""
+    for i, ch in enumerate(item):
+        if ch == "/" and item[i + 1:].split(":")[0] in LCV_CHOICES and item[:i].split(":")[0] in LKV_CHOICES:
+            return item[:i], item[i + 1:]
+    return None
+
+
 def parse_pairs(text: str) -> list[tuple[str, str]]:
     pairs = []
     for item in text.split(","):
-        lkv, sep, lcv = item.strip().partition("/")
-        if not sep:
-            raise argparse.ArgumentTypeError(f"pair {item!r} is not LKV/LCV (e.g. sdp/gt)")
+        split = _split_pair(item.strip())
+        if split is None:
+            raise argparse.ArgumentTypeError(f"pair {item!r} is not LKV/LCV with LKV in {LKV_CHOICES} and LCV in "
+                                             f"{LCV_CHOICES} (e.g. sdp/gt)")
+        lkv, lcv = split
         if lkv.split(":")[0] not in LKV_CHOICES:
             raise argparse.ArgumentTypeError(f"pair {item!r}: the LKV must be one of {LKV_CHOICES} (human is not a batch option)")
         if lcv.split(":")[0] not in LCV_CHOICES:
@@ -60,14 +71,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-figures", action="store_true", help="write the tables only")
     p.add_argument("--sweeps", action="store_true",
                    help="also run the alpha_agg / beta_agg character sweeps of Figs. 10-11 (solves extra policies)")
+    p.add_argument("--scheduler", default=None,
+                   help="where the runs go: the local process pool (default), 'local' (a Dask LocalCluster) or "
+                        "tcp://HOST:PORT (a running Dask scheduler); results are identical")
+    p.add_argument("--lkv-characters", default="", metavar="LIST",
+                   help="character study: SDP LKV characters (conservative, neutral, aggressive, ZOO@alpha_agg=V, a "
+                        "policy file), comma-separated; with --lcv-characters every combination runs (SDP vs SDP) and "
+                        "characters.csv / characters.png give the matrix")
+    p.add_argument("--lcv-characters", default="", metavar="LIST", help="character study: SDP LCV characters (see above)")
 
 
 def run_evaluate(a: argparse.Namespace) -> int:
     out: Path = a.out
     out.mkdir(parents=True, exist_ok=True)
     cfg = ScenarioConfig(dt=a.dt, decision_dt=a.decision_dt, vehicle_model=a.vehicle_model)
+    if a.runs < 1:
+        raise SystemExit(f"evaluate: --runs must be at least 1, got {a.runs}")
+    study = _character_pairs(a)
+    pairs = study[0] if study else a.pairs
     t0 = time.perf_counter()
-    results = run_batch(a.pairs, a.conditions, a.runs, a.seed, cfg, workers=a.workers or None)
+    results = run_batch(pairs, a.conditions, a.runs, a.seed, cfg, workers=a.workers or None, scheduler=a.scheduler)
     wall = time.perf_counter() - t0
     rows = [aggregate(lkv, lcv, cond, runs) for (lkv, lcv, cond), runs in results.items()]
     ks = human_ks(results, rows)
@@ -79,7 +102,9 @@ def run_evaluate(a: argparse.Namespace) -> int:
         for (lkv, lcv, cond), runs in results.items():
             name = f"{lkv}-{lcv}-{cond}-{a.seed}".replace(":", "_").replace("/", "_")
             report.write_summary(runs[0], out / "runs" / name)
-    if not a.no_figures:
+    if study:
+        report.write_characters(rows, *study[1:], out)
+    if not a.no_figures and not study:
         _figures(a, results, rows, cfg, out)
         nominal = {f"{lkv}/{lcv}": runs for (lkv, lcv, cond), runs in results.items() if cond == "nominal"}
         if nominal:
@@ -87,6 +112,22 @@ def run_evaluate(a: argparse.Namespace) -> int:
     print(report.table3(rows))
     print(f"{a.runs * len(rows)} runs in {wall:.1f} s; wrote {out}/results.csv, {out}/table3.md")
     return 0
+
+
+def _character_pairs(a: argparse.Namespace):
+    """(SDP/SDP pairs, LKV characters, LCV characters) of a character study, or None."""
+    if not (a.lkv_characters or a.lcv_characters):
+        return None
+    def names(text: str) -> list[str]:
+        out: list[str] = []
+        for c in (c.strip() for c in (text or "neutral").split(",")):
+            if out and "=" in c and "@" not in c:  # the next key of a selector (ZOO@a=1,b=2)
+                out[-1] += "," + c
+            elif c:
+                out.append(c)
+        return ["sdp" if c == "neutral" else f"sdp:{c}" for c in out]
+    lkv, lcv = names(a.lkv_characters), names(a.lcv_characters)
+    return [(x, y) for x in lkv for y in lcv], lkv, lcv
 
 
 def human_ks(results, rows) -> dict[str, tuple[float, float]]:
@@ -199,17 +240,16 @@ def _human_data(a: argparse.Namespace):
 
 def _sdp_policies(role: str, arg: str, per, fold, shipped, progress: bool = True) -> dict[int, object]:
     from policy_tools import load_policy
-    from policy_tools.defaults import cached_policy, config_path
+    from policy_tools.defaults import cache_dir, config_path
     from policy_tools.mdp import MDPConfig
     from policy_tools.validation import fold_tpms
+    from policy_tools.zoo import Job, solve_many
 
     if arg.endswith(".npz"):
         return {-1: load_policy(arg)}
     cfg = MDPConfig.load(config_path(role, arg))
     tpms = fold_tpms(per, fold, shipped)
-    from .calibration import solve_all
-
-    files = solve_all([(cfg, tpms[f]) for f in sorted(tpms)], workers=1, progress=progress)
+    files = solve_many([Job(cfg, tpms[f]) for f in sorted(tpms)], cache_dir(), progress=progress)
     return {f: load_policy(p) for f, p in zip(sorted(tpms), files)}
 
 
@@ -249,6 +289,9 @@ def add_calibrate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--comfort", default="0.05,0.2",
                    help="comfort weights to try (alpha_comf; beta_comf_x and beta_comf_y alike) (default 0.05,0.2)")
     p.add_argument("--workers", type=int, default=2, help="solver processes sharing the cores (default 2)")
+    p.add_argument("--scheduler", default=None,
+                   help="where the solves go: the local process pool (default), 'local' (a Dask LocalCluster) or "
+                        "tcp://HOST:PORT (a running Dask scheduler)")
 
 
 def run_calibrate(a: argparse.Namespace) -> int:
@@ -266,7 +309,8 @@ def run_calibrate(a: argparse.Namespace) -> int:
     except ValueError:
         raise SystemExit(f"calibrate: --safety-scale {a.safety_scale!r} / --comfort {a.comfort!r}: comma-separated numbers") from None
     cases, per, fold, shipped = _human_data(a)
-    res = calibrate(cases, fold, a.role, fold_tpms(per, fold, shipped), scales, comforts, a.workers)
+    res = calibrate(cases, fold, a.role, fold_tpms(per, fold, shipped), scales, comforts, a.workers,
+                    scheduler=a.scheduler)
     base = {name: float(np.mean([rp.score(c, a.role, rp.drive(c, a.role, rp.baseline(a.role, name)(0)))["rmse_x"]
                                  for c in cases])) for name in ("constant", "idm" if a.role == "lkv" else "gt")}
     res["baselines_error"] = base

@@ -180,3 +180,46 @@ def plot_sweep(curves: dict[float, dict[str, np.ndarray]], role: str, png: Path,
     fig.tight_layout()
     fig.savefig(png, dpi=110)
     plt.close(fig)
+
+
+CHARACTER_METRICS = (("collision_rate", "collision rate [%]", 100.0), ("lkv_mean_speed", "LKV mean speed [m/s]", 1.0),
+                     ("lcv_mean_speed", "LCV mean speed [m/s]", 1.0), ("lkv_jerk_rms", "LKV RMS jerk [m/s³]", 1.0),
+                     ("lcv_jerk_rms", "LCV RMS jerk [m/s³]", 1.0), ("lane_change_rate", "lane change completed [%]", 100.0))
+
+
+def _char_label(name: str) -> str:
+    arg = name.partition(":")[2]
+    return arg.partition("@")[2] or Path(arg).stem if arg else "neutral"
+
+
+def write_characters(rows: list[dict[str, Any]], lkv: list[str], lcv: list[str], out: Path) -> None:
+    """The LKV-character x LCV-character matrix: characters.csv and, per condition, heat maps of collision
+    rate, mean speeds, RMS jerk and lane-change rate (the paper's Figs. 10-11, both characters at once)."""
+    keys = ["lkv", "lcv", "condition", "runs"] + [k for k, _, _ in CHARACTER_METRICS] + ["gap_median", "thw_median"]
+    with open(out / "characters.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["lkv_character", "lcv_character", *keys], extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({"lkv_character": _char_label(r["lkv"]), "lcv_character": _char_label(r["lcv"]),
+                        **{k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()}})
+    plt = _plt()
+    for cond in dict.fromkeys(r["condition"] for r in rows):
+        by = {(r["lkv"], r["lcv"]): r for r in rows if r["condition"] == cond}
+        fig, axes = plt.subplots(2, 3, figsize=(4 + 1.3 * len(lcv) * 3, 2 + 1.1 * len(lkv) * 2), squeeze=False)
+        for ax, (key, title, scale) in zip(axes.ravel(), CHARACTER_METRICS):
+            m = np.array([[by[a, b][key] * scale for b in lcv] for a in lkv], float)
+            im = ax.imshow(m, cmap="viridis", aspect="auto")
+            for i in range(len(lkv)):
+                for j in range(len(lcv)):
+                    ax.text(j, i, f"{m[i, j]:.2f}", ha="center", va="center", fontsize=7,
+                            color="w" if m[i, j] < np.nanmean(m) else "k")
+            ax.set_xticks(range(len(lcv)), [_char_label(b) for b in lcv], fontsize=7, rotation=30)
+            ax.set_yticks(range(len(lkv)), [_char_label(a) for a in lkv], fontsize=7)
+            ax.set_xlabel("LCV character")
+            ax.set_ylabel("LKV character")
+            ax.set_title(title, fontsize=9)
+            fig.colorbar(im, ax=ax, shrink=0.8)
+        fig.suptitle(f"SDP LKV character x SDP LCV character ({cond}, {rows[0]['runs']} runs each)")
+        fig.tight_layout()
+        fig.savefig(out / ("characters.png" if cond == "nominal" else f"characters_{cond}.png"), dpi=100)
+        plt.close(fig)

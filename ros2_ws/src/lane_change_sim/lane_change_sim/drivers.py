@@ -108,16 +108,17 @@ class SdpDriverNode(DriverNode):
 
     def make_driver(self):
         from policy_tools import load_policy
-        from policy_tools.defaults import default_policy
+        from policy_tools.defaults import resolve_policy
         from policy_tools.npzfile import ModelFileError, sha256_of
+        from policy_tools.zoo import ZooError
 
-        spec = declare(self, "policy", "", "policy file (.npz), or a default character: '' (neutral), "
-                                           "'aggressive', 'conservative'")
+        spec = declare(self, "policy", "", "policy file (.npz), a default character: '' (neutral), "
+                                           "'aggressive', 'conservative', or a zoo selector ZOO@alpha_agg=0.01")
         lookup = declare(self, "lookup", "linear", "policy look-up", choices=("nearest", "linear"))
         try:
-            path = spec if spec.endswith(".npz") else default_policy(self.role, spec, progress=False)
+            path = resolve_policy(self.role, spec)
             policy = load_policy(path, lookup)
-        except (ModelFileError, FileNotFoundError) as exc:
+        except (ModelFileError, FileNotFoundError, ZooError) as exc:
             raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'policy': {exc}") from None
         if policy.role != self.role:
             raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'policy': {path} is an "

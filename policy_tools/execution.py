@@ -1,0 +1,107 @@
+"""One execution layer for every batch job (the Monte Carlo evaluation, solves of many MDPs, the
+calibration): a local process pool by default, or a Dask cluster.
+
+* ``scheduler=None``: ``workers`` local processes (1: in this process);
+* ``scheduler="local"``: a Dask ``LocalCluster`` sized to the machine (``workers`` processes of one
+  thread each, default one per core);
+* ``scheduler="tcp://HOST:PORT"``: an existing Dask cluster (``dask scheduler`` / ``dask worker`` on
+  several machines, dask-jobqueue on SLURM, ...).  Its workers need this project installed and every
+  file the tasks name (policies, the zoo folder) readable at the same path.
+
+Results come back in the order of the inputs, whichever runs them, so the same jobs give the same
+numbers.  A task whose Dask worker dies is run again on another worker (up to ``RETRIES`` times).
+"""
+from __future__ import annotations
+
+import logging
+import os
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
+from functools import partial
+from typing import Any, Callable, Iterable, Iterator
+
+RETRIES = 3
+CONNECT_TIMEOUT_S = 10
+
+
+class SchedulerError(ValueError):
+    """A Dask scheduler that cannot be reached or started (the message names the address)."""
+
+
+def check_scheduler(text: str | None) -> str | None:
+    """``None``, ``local`` or ``tcp://HOST:PORT`` (the value of every command's ``--scheduler``)."""
+    if text in (None, "", "pool"):
+        return None
+    if text == "local" or text.startswith(("tcp://", "tls://")):
+        if text != "local" and ":" not in text.split("://", 1)[1]:
+            raise SchedulerError(f"--scheduler {text!r}: give the port too, e.g. tcp://{text.split('://', 1)[1]}:8786")
+        return text
+    raise SchedulerError(f"--scheduler {text!r}: expected 'local' or tcp://HOST:PORT")
+
+
+class _Local:
+    def __init__(self, workers: int, initializer: Callable | None, initargs: tuple) -> None:
+        self.workers = workers
+        self.pool = (ProcessPoolExecutor(workers, initializer=initializer, initargs=initargs)
+                     if workers > 1 else None)
+        if self.pool is None and initializer:
+            initializer(*initargs)
+
+    def map(self, fn: Callable, items: Iterable) -> Iterator[Any]:
+        return self.pool.map(fn, items) if self.pool else map(fn, items)
+
+    def close(self) -> None:
+        if self.pool:
+            self.pool.shutdown(cancel_futures=True)
+
+
+class _Dask:
+    def __init__(self, scheduler: str, workers: int | None, initializer: Callable | None, initargs: tuple) -> None:
+        try:
+            from distributed import Client, LocalCluster
+        except ImportError:
+            raise SchedulerError("--scheduler needs Dask distributed: pip install 'dask[distributed]'") from None
+        logging.getLogger("distributed").setLevel(logging.WARNING)
+        self.cluster = None
+        try:
+            if scheduler == "local":
+                self.cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
+                                            processes=True, dashboard_address=None, host="127.0.0.1",
+                                            silence_logs=logging.WARNING)
+                self.client = Client(self.cluster)
+            else:
+                self.client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
+        except (OSError, TimeoutError) as exc:
+            if self.cluster is not None:
+                self.cluster.close()
+            raise SchedulerError(f"cannot reach the Dask scheduler at {scheduler} within {CONNECT_TIMEOUT_S} s "
+                                 f"({type(exc).__name__}: {exc})") from None
+        self.workers = len(self.client.scheduler_info().get("workers", {})) or (workers or 1)
+        if initializer:
+            self.client.register_worker_callbacks(partial(initializer, *initargs))
+
+    def map(self, fn: Callable, items: Iterable) -> Iterator[Any]:
+        futures = self.client.map(fn, list(items), pure=False, retries=RETRIES)
+        try:
+            for f in futures:
+                yield f.result()
+        finally:
+            self.client.cancel(futures)
+
+    def close(self) -> None:
+        self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+
+
+@contextmanager
+def executor(scheduler: str | None = None, workers: int | None = None, initializer: Callable | None = None,
+             initargs: tuple = ()):
+    """An object with ``map(fn, items)`` (results in input order) and ``workers``; see the module doc."""
+    scheduler = check_scheduler(scheduler)
+    ex = (_Local(workers or min(2, os.cpu_count() or 1), initializer, initargs) if scheduler is None
+          else _Dask(scheduler, workers, initializer, initargs))
+    try:
+        yield ex
+    finally:
+        ex.close()

@@ -1,0 +1,158 @@
+"""Many policies solved once each: the policy zoo of driver characters, and the solves of a calibration.
+
+Every policy file is named by the hash of its MDP settings and its TPM (``<name>-<key>.npz``), so a
+finished policy is never solved again and a killed sweep resumes where it stopped.  Solves run on the
+execution layer (:mod:`policy_tools.execution`): a task gets the MDP and the TPM and returns the solved
+policy, which this process writes (atomically), so workers on other machines need no shared folder.
+
+A zoo folder holds ``index.json``: every policy with its role, weights, TPM hash and solve report.  A
+*selector* ``ZOO@key=value[,key=value]`` (e.g. ``zoo@alpha_agg=0.01``) names the one policy of a role
+in a zoo whose weights match.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from . import __version__
+from .execution import executor
+from .mdp import MDPConfig
+from .npzfile import sha256_of
+from .policy import Policy
+from .tpm import TPM
+
+INDEX = "index.json"
+CHARACTER = {"lkv": "alpha_agg", "lcv": "beta_agg"}
+
+
+class ZooError(ValueError):
+    """A selector that names no policy, or more than one (the message lists what the zoo holds)."""
+
+
+def policy_key(cfg: MDPConfig, tpm_digest: str) -> str:
+    return hashlib.sha256((json.dumps(cfg.to_dict(), sort_keys=True) + tpm_digest + __version__).encode()).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class Job:
+    cfg: MDPConfig
+    tpm: TPM
+    tpm_file: Path | None = None  # where the TPM came from (its sha256 goes into the policy), if a file
+
+
+def _init(threads: int) -> None:
+    import numba
+
+    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+
+
+def _solve(args: tuple[MDPConfig, TPM, str, str, str]) -> Policy:
+    from .defaults import solve_policy
+
+    return solve_policy(*args, progress=False)
+
+
+def solve_many(jobs: list[Job], folder: Path, scheduler: str | None = None, workers: int | None = None,
+               progress: bool = True) -> list[Path]:
+    """The policy file of every job in ``folder``, solving the missing ones (in parallel)."""
+    from tqdm import tqdm
+
+    from .defaults import tpm_digest
+
+    folder.mkdir(parents=True, exist_ok=True)
+    digests = {id(j.tpm): tpm_digest(j.tpm) for j in jobs}
+    paths = [folder / f"{j.cfg.name or j.cfg.role}-{policy_key(j.cfg, digests[id(j.tpm)])}.npz" for j in jobs]
+    todo, seen = [], set()
+    for i, p in enumerate(paths):  # each missing file once, even if several jobs name it
+        if not p.is_file() and p not in seen:
+            seen.add(p)
+            todo.append(i)
+    bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="solve", unit="policy", disable=not progress)
+    if todo:
+        n = workers or (min(2, os.cpu_count() or 1) if scheduler is None else None)
+        threads = max(1, (os.cpu_count() or 1) // (n or os.cpu_count() or 1))
+        with executor(scheduler, n if len(todo) > 1 or scheduler else 1, _init, (threads,)) as ex:
+            args = [(jobs[i].cfg, jobs[i].tpm, digests[id(jobs[i].tpm)],
+                     sha256_of(jobs[i].tpm_file) if jobs[i].tpm_file else "",
+                     jobs[i].tpm_file.name if jobs[i].tpm_file else "") for i in todo]
+            for i, pol in zip(todo, ex.map(_solve, args)):
+                pol.save(paths[i])
+                bar.update(1)
+    bar.close()
+    return paths
+
+
+def _entry(path: Path, pol: Policy, digest: str) -> dict[str, Any]:
+    rep = pol.meta.get("solver", {})
+    return {"file": path.name, "role": pol.role, "name": pol.cfg.name, "weights": dict(pol.cfg.weights),
+            "tpm_sha256": pol.meta.get("tpm_sha256", ""), "tpm_digest": digest,
+            "converged": rep.get("converged"), "iterations": len(rep.get("iterations", [])), "wall_s": rep.get("wall_s")}
+
+
+def write_index(folder: Path) -> list[dict[str, Any]]:
+    """Rewrite ``index.json`` from the policy files in the folder (atomically)."""
+    entries = []
+    for p in sorted(folder.glob("*.npz")):
+        if p.name.endswith(".tmp.npz"):
+            continue
+        pol = Policy.load(p)
+        entries.append(_entry(p, pol, pol.meta.get("tpm_digest", "")))
+    tmp = folder / (INDEX + ".tmp")
+    tmp.write_text(json.dumps({"policies": entries}, indent=1) + "\n")
+    tmp.replace(folder / INDEX)
+    return entries
+
+
+def sweep(roles: list[str], characters: dict[str, list[float]], weights: dict[str, float], folder: Path,
+          scheduler: str | None = None, workers: int | None = None, progress: bool = True,
+          configs: dict[str, Path] | None = None) -> list[dict[str, Any]]:
+    """Solve the default MDP of each role for every value of its character weight (alpha_agg for the
+    LKV, beta_agg for the LCV; an LKV policy does not depend on beta_agg, so an alpha x beta grid of
+    characters needs one solve per value, not per cell), with ``weights`` changed; returns the index.
+    ``configs`` replaces a role's default MDP configuration file."""
+    from .defaults import config_path, tpm_path
+
+    jobs = []
+    for role in roles:
+        base = MDPConfig.load((configs or {}).get(role) or config_path(role))
+        own = {k: v for k, v in weights.items() if k in base.weights}
+        tpm = TPM.load(tpm_path(role))
+        for w in characters.get(role) or [base.weights[CHARACTER[role]]]:
+            cfg = base.with_weights(**own, **{CHARACTER[role]: w})
+            jobs.append(Job(MDPConfig.from_dict({**cfg.to_dict(), "name": role}), tpm, tpm_path(role)))
+    solve_many(jobs, folder, scheduler, workers, progress)
+    return write_index(folder)
+
+
+def is_selector(spec: str) -> bool:
+    return "@" in spec and not spec.endswith(".npz")
+
+
+def select(spec: str, role: str) -> Path:
+    """The policy file named by ``ZOO@key=value[,key=value]`` for ``role``."""
+    folder, _, query = spec.partition("@")
+    index = Path(folder) / INDEX
+    if not index.is_file():
+        raise ZooError(f"{spec}: {index} does not exist (run policy-tools sweep --out {folder} first)")
+    want = {}
+    for item in filter(None, query.split(",")):
+        k, eq, v = item.partition("=")
+        try:
+            want[k.strip()] = float(v)
+        except ValueError:
+            raise ZooError(f"{spec}: {item!r} is not key=number") from None
+        if not eq:
+            raise ZooError(f"{spec}: {item!r} is not key=number")
+    entries = [e for e in json.loads(index.read_text())["policies"] if e["role"] == role]
+    hits = [e for e in entries if all(k in e["weights"] and abs(e["weights"][k] - v) <= 1e-12 * max(1, abs(v))
+                                      for k, v in want.items())]
+    if len(hits) != 1:
+        have = "; ".join(", ".join(f"{k}={e['weights'][k]:g}" for k in sorted(want) if k in e["weights"]) or e["file"]
+                         for e in entries) or "none"
+        raise ZooError(f"{spec}: {'no' if not hits else len(hits)} {role.upper()} policies match "
+                       f"(the zoo's {role.upper()} policies: {have})")
+    return Path(folder) / hits[0]["file"]
