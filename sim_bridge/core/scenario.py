@@ -4,7 +4,8 @@ Road: straight, two lanes of ``lane_width``; the LKV's lane is centred on y = 0,
 lane to its left (y = lane_width) and must change into the LKV's lane.  Initial conditions come from a
 seed: nominal = Table I (X ~ U(-5, 5) m each, v_X ~ U(32.8, 47.2) km/h each, target speed = initial);
 harsh = near-collision starts (the LCV within +-1 m and +-0.5 m/s of the LKV) plus noisy sensing of the
-opponent (zero-mean Gaussian, radar-like sigmas: 0.5 m along, 0.2 m across, 0.5 m/s, 0.2 m/s; seeded).
+opponent (zero-mean Gaussian, radar-like sigmas: 0.5 m along, 0.2 m across, 0.5 m/s, 0.2 m/s; seeded),
+filtered by a constant-velocity Kalman tracker (``tracker=False``: the raw measurements, as before).
 
 A run ends on collision, on a completed lane change that stays settled for ``settle_s``, or at
 ``t_max``.  :class:`Simulation` is the in-process loop; the ROS nodes use its parts
@@ -20,6 +21,7 @@ import numpy as np
 
 from . import metrics
 from .drivers import Command, Driver, Observation
+from .tracker import Tracker, TrackerSpec
 from .vehicle import VehicleState, make_vehicle
 
 CONDITIONS = ("nominal", "harsh")
@@ -45,6 +47,8 @@ class ScenarioConfig:
     vehicle_model: str = "point_mass"
     condition: str = "nominal"
     noise: NoiseSpec = field(default_factory=NoiseSpec)
+    tracker: bool = True  # harsh: drivers act on a Kalman filter's estimate (False: on the raw measurement)
+    tracking: TrackerSpec = field(default_factory=TrackerSpec)
 
     def __post_init__(self) -> None:
         if not 0.01 - 1e-12 <= self.dt <= 0.05 + 1e-12:
@@ -87,20 +91,35 @@ def initial_conditions(seed: int, condition: str = "nominal") -> InitialConditio
 
 
 class Sensor:
-    """What a driver sees of its opponent: the truth (nominal) or the truth plus seeded noise (harsh)."""
+    """What a driver perceives of its opponent, called once per decision: the truth (nominal), or the
+    truth plus seeded noise (harsh) filtered by a :class:`~sim_bridge.core.tracker.Tracker` (unless
+    ``cfg.tracker`` is off: then the raw measurement)."""
 
     def __init__(self, seed: int, role: str, cfg: ScenarioConfig) -> None:
         self.noisy = cfg.condition == "harsh"
         self.n = cfg.noise
+        self.dt = cfg.decision_dt
         self.rng = np.random.default_rng([seed, 1 if role == "lkv" else 2])
+        n = cfg.noise
+        self.tracker = Tracker(cfg.tracking, n.sigma_x, n.sigma_y, n.sigma_vx, n.sigma_vy) if self.noisy and cfg.tracker else None
 
     def observe(self, s: VehicleState) -> VehicleState:
         if not self.noisy:
             return s
         e = self.rng.normal(0.0, 1.0, 4)
         n = self.n
-        return VehicleState(s.x + n.sigma_x * e[0], s.y + n.sigma_y * e[1], s.vx + n.sigma_vx * e[2],
-                            s.vy + n.sigma_vy * e[3], s.ax, s.ay, s.yaw)
+        z = (s.x + n.sigma_x * e[0], s.y + n.sigma_y * e[1], s.vx + n.sigma_vx * e[2], s.vy + n.sigma_vy * e[3])
+        if self.tracker is not None:
+            z = self.tracker.step(*z, self.dt)
+        return VehicleState(*z, s.ax, s.ay, s.yaw)
+
+    def covariance(self) -> np.ndarray:
+        """Covariance of the last perceived (x, y, vx, vy): zero (truth), the measurement's, or the tracker's."""
+        if not self.noisy:
+            return np.zeros((4, 4))
+        if self.tracker is None:
+            return np.diag([self.n.sigma_x**2, self.n.sigma_y**2, self.n.sigma_vx**2, self.n.sigma_vy**2])
+        return self.tracker.covariance()
 
 
 class Trace:

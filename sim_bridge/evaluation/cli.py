@@ -68,6 +68,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicle-model", choices=("point_mass", "ks", "st"), default="point_mass",
                    help="vehicle dynamics: point_mass (eq. 5 exactly) or the single-track ks / st models")
     p.add_argument("--workers", type=int, default=0, help="worker processes (default: both cores)")
+    p.add_argument("--no-tracker", action="store_true",
+                   help="harsh runs: drivers act on the raw noisy measurements instead of the Kalman tracker's estimate")
     p.add_argument("--no-figures", action="store_true", help="write the tables only")
     p.add_argument("--sweeps", action="store_true",
                    help="also run the alpha_agg / beta_agg character sweeps of Figs. 10-11 (solves extra policies)")
@@ -84,7 +86,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run_evaluate(a: argparse.Namespace) -> int:
     out: Path = a.out
     out.mkdir(parents=True, exist_ok=True)
-    cfg = ScenarioConfig(dt=a.dt, decision_dt=a.decision_dt, vehicle_model=a.vehicle_model)
+    cfg = ScenarioConfig(dt=a.dt, decision_dt=a.decision_dt, vehicle_model=a.vehicle_model, tracker=not a.no_tracker)
     if a.runs < 1:
         raise SystemExit(f"evaluate: --runs must be at least 1, got {a.runs}")
     study = _character_pairs(a)

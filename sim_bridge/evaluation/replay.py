@@ -247,7 +247,7 @@ def plot_cases(cases: list[Case], role: str, trajectories: dict[str, list[dict[s
             ax_x.plot(c.t, sign * (other["x"] - tr["x"]), lw=1.2, label=name)
         for a in (ax_v, ax_x):
             a.axvline(c.t[c.i_cross], color="0.6", ls=":", lw=1)
-        ax_v.set_title(c.key, fontsize=7)
+        ax_v.set_title(c.key.rsplit("/", 1)[-1], fontsize=7)
         ax_v.set_ylabel(f"{role.upper()} speed [m/s]")
         ax_x.set_ylabel("X_rel = X_LCV - X_LKV [m]")
         ax_x.set_xlabel("t [s] (dotted: the human's crossing)")

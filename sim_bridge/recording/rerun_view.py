@@ -1,4 +1,5 @@
-"""A run in Rerun: the road with its lane markings, the vehicles as oriented boxes, their trajectories,
+"""A run in Rerun: the road with its lane markings, the vehicles as oriented boxes (and, thinner, each
+driver's perceived opponent with its 2-sigma position ellipse), their trajectories,
 speed / acceleration / jerk / distance plots, the decision-makers' commands and the run status, on a
 ``sim_time`` timeline, with a blueprint that opens on that layout.
 
@@ -26,7 +27,8 @@ STATUS_LEVEL = {"running": "INFO", "completed": "INFO", "timeout": "WARN", "coll
 #: topics the view uses (the bridge subscribes to these; bag conversion reads these)
 TOPICS = {**{f"/{r}/{k}": t for r in ROLES for k, t in (("odom", "nav_msgs/msg/Odometry"),
                                                         ("accel", "geometry_msgs/msg/AccelStamped"),
-                                                        ("cmd", "geometry_msgs/msg/AccelStamped"))},
+                                                        ("cmd", "geometry_msgs/msg/AccelStamped"),
+                                                        ("perceived", "nav_msgs/msg/Odometry"))},
           "/run/status": "diagnostic_msgs/msg/DiagnosticArray", "/sim_clock/status": "diagnostic_msgs/msg/DiagnosticArray",
           "/run/initial_conditions": "std_msgs/msg/String"}
 
@@ -115,6 +117,8 @@ class RunView:
             return
         if kind == "odom":
             self._odom(role, t, msg)
+        elif kind == "perceived":
+            self._perceived(role, msg)
         elif kind == "accel":
             ax = float(msg.accel.linear.x)
             self.rec.log(f"plots/accel/{role}", rr.Scalars(ax))
@@ -126,6 +130,22 @@ class RunView:
             self.rec.log(f"plots/cmd/{role}/a_x", rr.Scalars(float(msg.accel.linear.x)))
             if role == "lcv":
                 self.rec.log(f"plots/cmd/{role}/a_y", rr.Scalars(float(msg.accel.linear.y)))
+
+    def _perceived(self, role: str, m: Any) -> None:
+        """What ``role``'s driver perceives of its opponent: a thin box with a 2-sigma position ellipse."""
+        import rerun as rr
+
+        q = m.pose.pose.orientation
+        yaw = 2.0 * math.atan2(q.z, q.w)
+        x, y = float(m.pose.pose.position.x), float(m.pose.pose.position.y)
+        sx, sy = math.sqrt(max(m.pose.covariance[0], 0.0)), math.sqrt(max(m.pose.covariance[7], 0.0))
+        other = "lcv" if role == "lkv" else "lkv"
+        corners = footprint(x, y, yaw)
+        a = np.linspace(0, 2 * math.pi, 25)
+        ellipse = np.c_[x + 2 * sx * np.cos(a), y + 2 * sy * np.sin(a)]
+        col = tuple(int(c * 0.6) for c in COLORS[other])
+        self.rec.log(f"world/perceived_by_{role}/box", rr.LineStrips2D([corners + corners[:1], ellipse.tolist()],
+                                                                     colors=col, radii=0.04))
 
     def _odom(self, role: str, t: int, m: Any) -> None:
         import rerun as rr

@@ -66,6 +66,24 @@ def to_odometry(s: VehicleState, k: int, dt_ns: int, ns: str) -> Odometry:
     return m
 
 
+def perceived_odometry(s: VehicleState, cov, k: int, dt_ns: int, ns: str) -> Odometry:
+    """What a driver perceives of its opponent, with the estimate's covariance: ``cov`` is 4x4 over the
+    road-frame (x, y, vx, vy); the twist (and its covariance) is in the opponent's body frame, as in odom."""
+    m = to_odometry(s, k, dt_ns, ns)
+    m.child_frame_id = f"{ns}/perceived"
+    P = [0.0] * 36
+    P[0], P[1], P[6], P[7] = cov[0][0], cov[0][1], cov[1][0], cov[1][1]
+    c, sn = math.cos(s.yaw), math.sin(s.yaw)
+    R = ((c, sn), (-sn, c))  # road -> body
+    V = [[cov[2 + i][2 + j] for j in range(2)] for i in range(2)]
+    T = [0.0] * 36
+    for a in range(2):
+        for b in range(2):
+            T[6 * a + b] = sum(R[a][i] * V[i][j] * R[b][j] for i in range(2) for j in range(2))
+    m.pose.covariance, m.twist.covariance = P, T
+    return m
+
+
 def from_odometry(m: Odometry, accel: tuple[float, float] = (0.0, 0.0)) -> VehicleState:
     q = m.pose.pose.orientation
     yaw = 2.0 * math.atan2(q.z, q.w)

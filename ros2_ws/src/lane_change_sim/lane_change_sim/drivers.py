@@ -27,6 +27,7 @@ from .common import (
     declare,
     dt_to_ns,
     from_odometry,
+    perceived_odometry,
     run,
     step_of,
     stop_on_run_end,
@@ -60,6 +61,9 @@ class DriverNode(Node):
         self.cmd = Command(0.0)
         self.exit_code = None
         self.pub = self.create_publisher(AccelStamped, "cmd", RELIABLE)
+        # what this driver perceives of its opponent (the tracker's estimate under noisy sensing), for the
+        # recorder and the viewer; nothing waits for it
+        self.perceived_pub = self.create_publisher(Odometry, "perceived", RELIABLE)
         self.create_subscription(String, "/run/initial_conditions", self._on_initial, LATCHED)
         for r in ROLES:
             self.create_subscription(Odometry, f"/{r}/odom", lambda m, r=r: self._on_odom(r, m), RELIABLE)
@@ -98,6 +102,8 @@ class DriverNode(Node):
             self.cmd = self.driver.decide(obs)
         self.sent[k] = self.cmd
         self.pub.publish(accel_msg(self.cmd.ax, self.cmd.ay, k, self.dt_ns))
+        if k % self.every == 0:
+            self.perceived_pub.publish(perceived_odometry(other, self.sensor.covariance(), k, self.dt_ns, self.other))
         for r in ROLES:  # keep memory flat over long runs
             self.states[r].pop(k - 2, None)
         self.sent.pop(k - 5, None)
