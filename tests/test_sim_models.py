@@ -126,3 +126,52 @@ def test_single_track_follows_commands_within_limits():
     # the lateral command integrates to a 1.8 m shift (0.8 m/s^2 for 1.5 s each way) and no lateral speed
     assert states[-1].y == pytest.approx(3.5 - 1.8, abs=0.15) and abs(states[-1].vy) < 0.1
     assert abs(v.x[2]) <= v.p.steering.max + 1e-9
+
+
+def test_leaving_the_road_ends_the_run_off_road():
+    """Two 3.5 m lanes centred on y = 0 and 3.5 plus a 1 m shoulder: edges at -2.75 and 6.25 m.  An LCV
+    steering left at 1 m/s^2 ends the run at the first step its footprint's left corner passes 6.25 m
+    (y = 3.5 + t^2 / 2, its yawed corner reaches 6.25 m at t = 1.8 s); a person holding the steering the same way ends
+    the run the same way."""
+    from sim_bridge.core.drivers import Command
+    from sim_bridge.core.human import HumanDriver, HumanInput
+    from sim_bridge.core.scenario import InitialConditions, ScenarioConfig, Simulation, summarize
+
+    class Left:
+        role, name = "lcv", "left"
+
+        def reset(self):
+            pass
+
+        def decide(self, obs):
+            return Command(0.0, 1.0)
+
+    class Keep:
+        role, name = "lkv", "keep"
+
+        def reset(self):
+            pass
+
+        def decide(self, obs):
+            return Command(0.0)
+
+    cfg = ScenarioConfig()
+    assert cfg.road_edges == (-2.75, 6.25)
+    sim = Simulation(Keep(), Left(), InitialConditions(0.0, 12.0, 30.0, 12.0), cfg, 0)
+    assert sim.run() == "off_road"
+    s = summarize(sim.trace, {})
+    assert s["end_reason"] == "off_road" and s["off_road"] == "lcv" and not s["collision"]
+    from sim_bridge.core.metrics import footprint
+
+    A = sim.trace.arrays("lcv")
+    left = [max(c[1] for c in footprint(A["x"][i], A["y"][i], A["yaw"][i])) for i in (-2, -1)]
+    assert left[0] <= 6.25 < left[1]
+    assert 1.6 < s["duration"] < 2.0  # the yawed footprint (atan(1.8 / 12) rad) reaches out 0.3 m sooner
+
+    class Person(HumanDriver):
+        def decide(self, obs):
+            self.feed(HumanInput(obs.t, ux=0.0, uy=1.0))  # holds 'steer left' the whole time
+            return super().decide(obs, obs.t)
+
+    sim = Simulation(Keep(), Person("lcv"), InitialConditions(0.0, 12.0, 30.0, 12.0), cfg, 0)
+    assert sim.run() == "off_road" and sim.trace.off_road == "lcv"

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Start one lane-change scenario of the networked simulator, every node its own process, record it, wait
 # for the run to end, stop every process started here, and exit with the run's status:
-#   0 lane change completed, 10 collision, 11 time limit, 20 a participant stopped answering,
+#   0 lane change completed, 10 collision, 11 time limit, 12 a vehicle left the road (off_road),
+#   20 a participant stopped answering,
 #   2 a node could not start (bad parameter, missing or mismatched policy file), 64 bad usage.
 #
 #   ros2_ws/launch/run_scenario.sh --lkv sdp|idm --lcv sdp|gt --seed 7 --out bags/run7

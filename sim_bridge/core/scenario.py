@@ -7,8 +7,8 @@ harsh = near-collision starts (the LCV within +-1 m and +-0.5 m/s of the LKV) pl
 opponent (zero-mean Gaussian, radar-like sigmas: 0.5 m along, 0.2 m across, 0.5 m/s, 0.2 m/s; seeded),
 filtered by a constant-velocity Kalman tracker (``tracker=False``: the raw measurements, as before).
 
-A run ends on collision, on a completed lane change that stays settled for ``settle_s``, or at
-``t_max``.  :class:`Simulation` is the in-process loop; the ROS nodes use its parts
+A run ends on collision, when a footprint leaves the road (two lanes plus a ``shoulder`` on each side:
+``off_road``), on a completed lane change that stays settled for ``settle_s``, or at ``t_max``.  :class:`Simulation` is the in-process loop; the ROS nodes use its parts
 (:class:`Sensor`, :class:`Trace`, :func:`summarize`) and the same vehicle models and drivers.
 """
 from __future__ import annotations
@@ -44,6 +44,7 @@ class ScenarioConfig:
     lane_width: float = 3.5
     settle_s: float = 1.0
     lane_tol: float = 0.5  # m: |y - target| for "in the target lane" (footprint inside it with 0.35 m margin)
+    shoulder: float = 1.0  # m of paved shoulder beyond each outer lane; a footprint beyond it is off the road
     vehicle_model: str = "point_mass"
     condition: str = "nominal"
     noise: NoiseSpec = field(default_factory=NoiseSpec)
@@ -58,6 +59,11 @@ class ScenarioConfig:
             raise ValueError(f"decision_dt ({self.decision_dt}) must be a multiple of dt ({self.dt})")
         if self.condition not in CONDITIONS:
             raise ValueError(f"condition must be one of {CONDITIONS}, got {self.condition!r}")
+
+    @property
+    def road_edges(self) -> tuple[float, float]:
+        """(right, left) edges of the road: two lanes centred on y = 0 and y = lane_width, plus shoulders."""
+        return -self.lane_width / 2 - self.shoulder, 1.5 * self.lane_width + self.shoulder
 
     @property
     def decision_every(self) -> int:
@@ -133,6 +139,7 @@ class Trace:
         self.rows: dict[str, list[tuple[float, ...]]] = {"lkv": [], "lcv": []}
         self.cmds: dict[str, list[tuple[float, float]]] = {"lkv": [], "lcv": []}
         self.collision_time: float | None = None
+        self.off_road: str | None = None  # the vehicle whose footprint left the road
         self.in_lane_since: float | None = None
         self.end_reason: str | None = None
 
@@ -147,6 +154,13 @@ class Trace:
             self.collision_time = t
             self.end_reason = "collision"
             return self.end_reason
+        lo, hi = self.cfg.road_edges
+        for role, v in (("lkv", lkv), ("lcv", lcv)):
+            ys = [c[1] for c in metrics.footprint(v.x, v.y, v.yaw)]
+            if min(ys) < lo or max(ys) > hi:
+                self.off_road = role
+                self.end_reason = "off_road"
+                return self.end_reason
         in_lane = abs(lcv.y - self.target_y) <= self.cfg.lane_tol
         if in_lane and self.in_lane_since is None:
             self.in_lane_since = t
@@ -192,6 +206,7 @@ def summarize(trace: Trace, meta: dict[str, Any]) -> dict[str, Any]:
         "condition": cfg.condition,
         "collision": trace.collision_time is not None,
         "collision_time": trace.collision_time,
+        "off_road": trace.off_road,
         "lane_change_completed": completed,
         "lane_change_time": trace.in_lane_since if completed else None,
         "end_reason": trace.end_reason,

@@ -126,6 +126,7 @@ def aggregate(lkv: str, lcv: str, condition: str, runs: list[dict[str, Any]]) ->
     row.update({"mean_distance": m, "mean_distance_ci_low": a, "mean_distance_ci_high": b})
     row["min_distance"] = float(np.nanmin(M["min_distance"]))
     row["lane_change_rate"] = sum(r["lane_change_completed"] for r in runs) / n
+    row["off_road_rate"] = sum(r["end_reason"] == "off_road" for r in runs) / n
     lct = [r["lane_change_time"] for r in runs if r["lane_change_time"] is not None]
     row["lane_change_time"] = float(np.mean(lct)) if lct else float("nan")
     row["dt"] = runs[0]["metrics"]["dt"]

@@ -15,7 +15,7 @@ COLUMNS = ("lkv", "lcv", "condition", "runs", "collisions", "collision_rate", "c
            "lkv_jerk_rms", "lcv_jerk_rms", "mean_distance", "lane_change_rate", "dt",
            "lkv_mean_speed_ci_low", "lkv_mean_speed_ci_high", "lcv_mean_speed_ci_low", "lcv_mean_speed_ci_high",
            "mean_distance_ci_low", "mean_distance_ci_high", "min_distance", "lane_change_time",
-           "crossed_rate", "gap_median", "gap_p5", "thw_median", "thw_p5", "thw_under_0_5", "gap_ks", "thw_ks")
+           "off_road_rate", "crossed_rate", "gap_median", "gap_p5", "thw_median", "thw_p5", "thw_under_0_5", "gap_ks", "thw_ks")
 
 # the paper's Table III and Figs. 12-13 (collision rates in %, nominal unless noted)
 PAPER = {

@@ -23,7 +23,9 @@ from sim_bridge.core.metrics import distance, footprint
 ROLES = ("lkv", "lcv")
 TRAIL = 600  # trajectory points shown: 30 s at dt 0.05 (a whole default 20 s run)
 COLORS = {"lkv": (66, 135, 245), "lcv": (245, 120, 66)}
-STATUS_LEVEL = {"running": "INFO", "completed": "INFO", "timeout": "WARN", "collision": "ERROR", "fault": "ERROR"}
+STATUS_LEVEL = {"running": "INFO", "completed": "INFO", "timeout": "WARN", "collision": "ERROR", "off_road": "ERROR",
+                "fault": "ERROR"}
+SHOULDER = 1.0  # m, the scenario's default (``ScenarioConfig.shoulder``)
 #: topics the view uses (the bridge subscribes to these; bag conversion reads these)
 TOPICS = {**{f"/{r}/{k}": t for r in ROLES for k, t in (("odom", "nav_msgs/msg/Odometry"),
                                                         ("accel", "geometry_msgs/msg/AccelStamped"),
@@ -56,6 +58,7 @@ def _t(stamp: Any) -> int:
 class RunView:
     rec: Any  # rerun.RecordingStream
     lane_width: float = 3.5
+    shoulder: float = SHOULDER
     road_length: float = 400.0
     # the last TRAIL positions: every step logs the strip, so a long (human) run stays linear in size
     trail: dict[str, deque] = field(default_factory=lambda: {r: deque(maxlen=TRAIL) for r in ROLES})
@@ -70,6 +73,9 @@ class RunView:
 
         w, x0, x1 = self.lane_width, -50.0, self.road_length
         edges = [[[x0, -w / 2], [x1, -w / 2]], [[x0, 1.5 * w], [x1, 1.5 * w]]]
+        kerbs = [[[x0, -w / 2 - self.shoulder], [x1, -w / 2 - self.shoulder]],
+                 [[x0, 1.5 * w + self.shoulder], [x1, 1.5 * w + self.shoulder]]]
+        self.rec.log("world/road/road_edges", rr.LineStrips2D(kerbs, colors=(200, 60, 60), radii=0.1), static=True)
         dashes = [[[a, w / 2], [a + 3.0, w / 2]] for a in np.arange(x0, x1, 12.0)]
         self.rec.log("world/road/edges", rr.LineStrips2D(edges, colors=(230, 230, 230), radii=0.08), static=True)
         self.rec.log("world/road/lane_line", rr.LineStrips2D(dashes, colors=(230, 230, 230), radii=0.06), static=True)
@@ -95,6 +101,7 @@ class RunView:
         if topic == "/run/initial_conditions":
             info = json.loads(msg.data)
             self.lane_width = float(info.get("lane_width", self.lane_width))
+            self.shoulder = float(info.get("shoulder", self.shoulder))
             self.rec.log("run/initial_conditions", rr.TextDocument(json.dumps(info, indent=1, sort_keys=True),
                                                                    media_type="text/markdown"), static=True)
             self.road()

@@ -37,7 +37,7 @@ OBSERVERS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=Re
                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 ROLES = ("lkv", "lcv")
-EXIT_CODES = {"completed": 0, "collision": 10, "timeout": 11, "fault": 20, "error": 2}
+EXIT_CODES = {"completed": 0, "collision": 10, "timeout": 11, "off_road": 12, "fault": 20, "error": 2}
 
 
 def stamp(k: int, dt_ns: int) -> Time:

@@ -50,6 +50,8 @@ class ScenarioSupervisor(Node):
         self.cfg = ScenarioConfig(dt=dt, decision_dt=declare(self, "decision_dt", 0.1, "decision period, s", 0.01, 1.0),
                                   t_max=declare(self, "t_max", 20.0, "time limit, s", 0.1, 3600.0),
                                   lane_width=declare(self, "lane_width", 3.5, "lane width, m", 2.5, 5.0),
+                                  shoulder=declare(self, "shoulder", 1.0, "shoulder beyond each outer lane, m (a "
+                                                   "footprint beyond it ends the run off_road)", 0.0, 10.0),
                                   vehicle_model=declare(self, "vehicle_model", "point_mass", "vehicle model",
                                                         choices=("point_mass", "ks", "st")),
                                   condition=condition)
@@ -71,6 +73,7 @@ class ScenarioSupervisor(Node):
         self.marker_pub = self.create_publisher(MarkerArray, "/run/markers", RELIABLE)
         init_pub = self.create_publisher(String, "/run/initial_conditions", LATCHED)
         init_pub.publish(json_msg({"seed": self.seed, "condition": condition, "lane_width": self.cfg.lane_width,
+                                   "shoulder": self.cfg.shoulder,
                                    "initial": vars(self.ic), "dt": dt}))
         for r in ROLES:
             self.create_subscription(Odometry, f"/{r}/odom", lambda m, r=r: self._on_odom(r, m), RELIABLE)
@@ -146,7 +149,8 @@ class ScenarioSupervisor(Node):
         if self.out:
             Path(self.out).mkdir(parents=True, exist_ok=True)
             (Path(self.out) / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True))
-        msg = message or f"run ended: {reason} at t = {k * self.cfg.dt:.2f} s"
+        off = f" (the {self.trace.off_road.upper()} left the road)" if reason == "off_road" else ""
+        msg = message or f"run ended: {reason} at t = {k * self.cfg.dt:.2f} s{off}"
         self._status(k, reason, msg)
         self.get_logger().info(msg)
         self.exit_code = EXIT_CODES[reason]
