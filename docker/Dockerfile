@@ -8,7 +8,7 @@
 # local Debian base: docker/docker_test.sh); the ros image is linted only.
 #
 # Base images are build arguments (defaults: the official images):
-#   --build-arg PIP_BASE=IMAGE   any Debian-like image whose `python` and `pip` are CPython >= 3.10
+#   --build-arg PIP_BASE=IMAGE   any Debian-like image whose `python` and `pip` are CPython >= 3.11
 #   --build-arg ROS_BASE=IMAGE   a ROS 2 Jazzy image (/opt/ros/jazzy)
 # Behind a TLS-intercepting proxy, give pip its CA bundle as a BuildKit secret (used, never stored):
 #   DOCKER_BUILDKIT=1 docker build --secret id=pip_ca,src=/path/to/ca-bundle.crt ...
@@ -34,13 +34,20 @@ ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 LANE_CHANGE_CACHE=/var/ca
 RUN apt-get update \
     && apt-get install -y --no-install-recommends tmux iproute2 \
     && rm -rf /var/lib/apt/lists/*
-WORKDIR /opt/lane_change_sim
-COPY --from=source /src ./
 COPY --from=source /entrypoint.sh /entrypoint.sh
-# pip_ca (optional secret): the CA bundle of a TLS-intercepting proxy, for this step only
+WORKDIR /opt/lane_change_sim
+# the dependencies first (pyproject.toml's, with the ros extra), a layer that a change of the code keeps;
+# pip_ca (an optional secret): the CA bundle of a TLS-intercepting proxy, for the step that uses it only
+COPY --from=source /src/pyproject.toml ./
 RUN --mount=type=secret,id=pip_ca \
     if [ -s /run/secrets/pip_ca ]; then export PIP_CERT=/run/secrets/pip_ca; fi \
-    && pip install --no-cache-dir -e ".[ros]" \
+    && python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; \
+print(*p['dependencies'], *p['optional-dependencies']['ros'], sep=chr(10))" >/tmp/requirements.txt \
+    && pip install --no-cache-dir -r /tmp/requirements.txt && rm /tmp/requirements.txt
+COPY --from=source /src ./
+RUN --mount=type=secret,id=pip_ca \
+    if [ -s /run/secrets/pip_ca ]; then export PIP_CERT=/run/secrets/pip_ca; fi \
+    && pip install --no-cache-dir --no-deps -e . \
     && python -c "from policy_tools.defaults import default_policy as p; p('lkv'); p('lcv')"
 ENTRYPOINT ["/entrypoint.sh"]
 CMD ["ros2_ws/launch/run_scenario.sh", "--help"]
@@ -55,13 +62,20 @@ ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_BREAK_SYSTEM_PACKAGES
 RUN apt-get update \
     && apt-get install -y --no-install-recommends python3-pip tmux iproute2 \
     && rm -rf /var/lib/apt/lists/*
-WORKDIR /opt/lane_change_sim
-COPY --from=source /src ./
 COPY --from=source /entrypoint.sh /entrypoint.sh
-# the core (policy_tools, sim_bridge) into the system Python that ROS uses; rclpy comes from /opt/ros
+WORKDIR /opt/lane_change_sim
+# the core (policy_tools, sim_bridge) into the system Python that ROS uses; rclpy comes from /opt/ros.
+# Its dependencies first, a layer that a change of the code keeps.
+COPY --from=source /src/pyproject.toml ./
 RUN --mount=type=secret,id=pip_ca \
     if [ -s /run/secrets/pip_ca ]; then export PIP_CERT=/run/secrets/pip_ca; fi \
-    && pip install --no-cache-dir --ignore-installed -e . \
+    && python3 -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; \
+print(*p['dependencies'], sep=chr(10))" >/tmp/requirements.txt \
+    && pip install --no-cache-dir --ignore-installed -r /tmp/requirements.txt && rm /tmp/requirements.txt
+COPY --from=source /src ./
+RUN --mount=type=secret,id=pip_ca \
+    if [ -s /run/secrets/pip_ca ]; then export PIP_CERT=/run/secrets/pip_ca; fi \
+    && pip install --no-cache-dir --ignore-installed --no-deps -e . \
     && python3 -c "from policy_tools.defaults import default_policy as p; p('lkv'); p('lcv')"
 WORKDIR /opt/lane_change_sim/ros2_ws
 RUN . /opt/ros/jazzy/setup.bash && colcon build --event-handlers console_direct-

@@ -24,7 +24,7 @@ set -euo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$REPO"
 T0=$SECONDS
-say() { echo "docker-test: $*"; }
+say() { printf 'docker-test: [%4d s] %s\n' "$(( SECONDS - T0 ))" "$*"; }
 skip() { echo "docker-test: SKIP: $*"; exit 0; }
 fail() { echo "docker-test: FAIL: $*" >&2; FAILED=1; exit 1; }
 
@@ -94,8 +94,9 @@ trap 'echo "docker-test: interrupted" >&2; exit 130' INT TERM HUP
 [ "$(uname -s)" = Linux ] || skip "a Docker engine needs Linux (this is $(uname -s))"
 [ "$(id -u)" = 0 ] || skip "starting a private dockerd needs root"
 need=()
-command -v "$DOCKERD" >/dev/null 2>&1 || [ "$DOCKERD" != dockerd ] || need+=(docker.io)
-[ -x /usr/bin/docker ] || need+=(docker.io)
+if ! [ -x /usr/bin/docker ] || ! { command -v "$DOCKERD" >/dev/null 2>&1 || [ "$DOCKERD" != dockerd ]; }; then
+  need+=(docker.io)
+fi
 command -v docker-compose >/dev/null 2>&1 || need+=(docker-compose)
 command -v debootstrap >/dev/null 2>&1 || need+=(debootstrap)
 if [ ${#need[@]} -gt 0 ] && [ "${LCS_DOCKER_INSTALL:-1}" = 1 ]; then
@@ -108,6 +109,7 @@ if [ ${#need[@]} -gt 0 ] && [ "${LCS_DOCKER_INSTALL:-1}" = 1 ]; then
   DEBIAN_FRONTEND=noninteractive timeout 600 apt-get install -y -qq --no-install-recommends "${need[@]}" >/dev/null 2>&1 ||
     skip "apt-get could not install ${need[*]}"
   [ -n "$POLICY_RC" ] && rm -f "$POLICY_RC"; POLICY_RC=""
+  say "installed in $(( SECONDS - T0 )) s"
 fi
 # the client of the same Debian package as the daemon (its BuildKit knows --secret without a buildx plugin)
 DOCKER="${LCS_DOCKER_CLIENT:-$( [ -x /usr/bin/docker ] && echo /usr/bin/docker || command -v docker || echo docker)}"
@@ -240,8 +242,24 @@ BUILD_S=$(( SECONDS - tb ))
 cached=$(grep -c '^#[0-9]* CACHED' "$RUN_DIR/build.log" || true)
 SIZE=$("$DOCKER" image inspect -f '{{.Size}}' "$IMAGE")
 say "image $IMAGE: $(awk -v s="$SIZE" 'BEGIN { printf "%.2f GB", s / 1e9 }') ($SIZE bytes), built in $BUILD_S s ($cached steps cached)"
-timeout 120 "$DOCKER" image prune -f >/dev/null 2>&1 || true            # the previous run's image
-timeout 300 "$DOCKER" builder prune -f --keep-storage 8GB >/dev/null 2>&1 || true
+if [ -n "$CA" ]; then  # the CA bundle was used, not stored: no file of the image has its bytes
+  # (vfs keeps the image's whole file system in the directory of its top layer, found by its chain ID)
+  chain=""
+  for d in $("$DOCKER" image inspect -f '{{range .RootFS.Layers}}{{.}} {{end}}' "$IMAGE"); do
+    if [ -z "$chain" ]; then chain=$d; else chain="sha256:$(printf '%s %s' "$chain" "$d" | sha256sum | cut -d' ' -f1)"; fi
+  done
+  top="$DATA/vfs/dir/$(cat "$DATA/image/vfs/layerdb/sha256/${chain#sha256:}/cache-id" 2>/dev/null)"
+  [ -d "$top/opt/lane_change_sim" ] || fail "cannot find the image's files ($top)"
+  ca_sum=$(sha256sum <"$CA" | cut -d' ' -f1)
+  found=$(find "$top" -xdev -type f -size "$(stat -c %s "$CA")c" -exec sha256sum {} + | grep "^$ca_sum" || true)
+  [ ! -e "$top/run/secrets/pip_ca" ] || found="$found $top/run/secrets/pip_ca"
+  [ -z "$found" ] || fail "the image holds the build's CA bundle: $found"
+  say "the image holds no copy of $CA"
+fi
+# keep what this build used, nothing older: vfs stores every layer as a full copy (the image alone takes
+# about 3.5 times its size on disk)
+timeout 120 "$DOCKER" image prune -f >/dev/null 2>&1 || true
+timeout 300 "$DOCKER" builder prune -f --filter "until=$(( SECONDS - tb + 120 ))s" >/dev/null 2>&1 || true
 
 # ---- 4. one run in a container, checked on the host against the in-process core -------------------------
 mkdir -p "$REPO/bags"

@@ -44,7 +44,12 @@ def test_dockerfile_copies_what_exists():
     assert re.search(r"^FROM \$\{PIP_BASE\} AS pip$", text, re.M)
     assert re.search(r"^FROM \$\{ROS_BASE\} AS ros$", text, re.M)
     # a CA bundle for pip comes in as a BuildKit secret, never as a file copied into the image
-    assert text.count("--mount=type=secret,id=pip_ca") == 2 and "PIP_CERT=/run/secrets/pip_ca" in text
+    runs = re.findall(r"^RUN (.*?)(?<!\\)$", text.replace("\\\n", "\\ "), re.M | re.S)
+    pip_runs = [r for r in runs if "pip install" in r]
+    assert len(pip_runs) == 4
+    for r in pip_runs:
+        assert r.startswith("--mount=type=secret,id=pip_ca ") and "export PIP_CERT=/run/secrets/pip_ca" in r, r
+    assert "/run/secrets" not in "".join(re.findall(r"^(?:COPY|ADD|ENV) .*$", text, re.M))
     assert (DOCKER / "entrypoint.sh").stat().st_mode & 0o111
 
 
