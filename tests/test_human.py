@@ -28,8 +28,8 @@ def test_command_ramps_to_the_limit_and_decays_after_release():
     assert d.decide(obs(), 4.0).ax == pytest.approx(-2.0)  # half of ax_min = -4
 
 
-def test_steering_and_the_lane_keeping_assist():
-    d = HumanDriver("lcv", HumanParams(lane_kp=1.0, lane_kd=2.0))
+def test_direct_lateral_command_and_the_lane_keeping_assist():
+    d = HumanDriver("lcv", HumanParams(lane_kp=1.0, lane_kd=2.0, steering=False))
     d.feed(HumanInput(0.0, uy=-1.0))
     assert d.decide(obs(), 0.0).ay == pytest.approx(-1.5)  # full right
     d.feed(HumanInput(0.1, uy=None))
@@ -38,6 +38,70 @@ def test_steering_and_the_lane_keeping_assist():
     # still in the left lane: back toward y = W
     assert d.decide(obs(y=3.0, vy=0.0), 0.3).ay == pytest.approx(0.5)
     assert HumanDriver("lkv").decide(obs(y=0.4), 0.0).ay == 0.0  # the LKV does not steer
+
+
+def test_a_steered_car_by_hand():
+    """Keys turn the wheel at 0.015 rad/s up to 0.015 rad and it self-centres at 0.03 rad/s; the angle is
+    the single-track's lateral acceleration v^2 tan(delta) / L (L = 2.578 m), within +-1.5 m/s^2."""
+    import math
+
+    a = lambda v, d: v * v * math.tan(d) / 2.578  # noqa: E731
+    d = HumanDriver("lcv")
+    d.feed(HumanInput(0.0, uy=-1.0))  # Right held
+    assert d.decide(obs(), 0.0).ay == 0.0  # the wheel has not turned yet
+    assert d.decide(obs(), 0.5).ay == pytest.approx(a(12.0, -0.0075))
+    assert d.decide(obs(), 2.0).ay == pytest.approx(a(12.0, -0.015))  # full lock: -0.84 m/s^2
+    d.feed(HumanInput(2.0, uy=None))  # let go: the wheel returns at 0.03 rad/s
+    assert d.decide(obs(), 2.25).ay == pytest.approx(a(12.0, -0.0075))
+    assert d.decide(obs(y=1.0, vy=-0.3), 2.75).ay == 0.0  # centred; no assist: the car keeps its heading
+    assert d.decide(obs(vx=30.0), 2.8).ay == 0.0
+    d.feed(HumanInput(3.0, uy=1.0))
+    d.decide(obs(vx=30.0), 3.0)
+    assert d.decide(obs(vx=30.0), 4.0).ay == pytest.approx(1.5)  # 30 m/s: 5.2 m/s^2 asked, 1.5 allowed
+    # with the assist: once the wheel is centred and untouched, it steers to the nearest lane centre
+    e = HumanDriver("lcv", HumanParams(lane_assist=True))
+    e.feed(HumanInput(0.0, uy=None))
+    e.decide(obs(), 0.0)
+    assert e.decide(obs(y=1.0, vy=-0.2), 0.1).ay == pytest.approx(-1.0 * 1.0 + 2.0 * 0.2)
+    # a stick is the steering angle: half right asks for -0.0075 rad, reached at 0.03 rad/s
+    g = HumanDriver("lcv", HumanParams(steer_input="angle"))
+    g.feed(HumanInput(0.0, uy=-0.5))
+    g.decide(obs(), 0.0)
+    assert g.decide(obs(), 0.1).ay == pytest.approx(a(12.0, -0.003))
+    assert g.decide(obs(), 1.0).ay == pytest.approx(a(12.0, -0.0075))
+
+
+def test_a_person_steers_a_lane_change_on_the_single_track_model():
+    """In-process, the kinematic single-track car: Right held until the car's centre is 0.5 m into the
+    lane change, then let go; the wheel self-centres and the assist settles the car in the LKV's lane.
+    Released later (a slower person, up to 0.6 s) it still completes."""
+    from sim_bridge.core.drivers import Command
+    from sim_bridge.core.scenario import InitialConditions, ScenarioConfig, Simulation
+
+    class Keep:
+        role, name = "lkv", "keep"
+
+        def reset(self):
+            pass
+
+        def decide(self, o):
+            return Command(0.0)
+
+    for delay in (0.0, 0.3, 0.6):
+        class Person(HumanDriver):
+            t_release = None
+
+            def decide(self, o):
+                if self.t_release is None and o.ego.y < W - 0.5:
+                    self.t_release = o.t + delay
+                held = self.t_release is None or o.t < self.t_release
+                self.feed(HumanInput(o.t, uy=-1.0 if held else None))
+                return super().decide(o, o.t)
+
+        sim = Simulation(Keep(), Person("lcv", HumanParams(lane_assist=True)), InitialConditions(-60.0, 12.0, 0.0, 12.0),
+                         ScenarioConfig(vehicle_model="ks"), 0)
+        assert sim.run() == "completed", delay
+        assert abs(sim.trace.arrays("lcv")["ay"]).max() <= 1.5 + 1e-6
 
 
 def test_fallback_after_the_input_timeout_and_back():

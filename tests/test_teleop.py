@@ -4,7 +4,9 @@ teleop_joystick fed Joy messages like a gamepad's (dead-zone, dead-man button, f
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -43,6 +45,12 @@ class Tmux:
         self.tmux("kill-server")
 
 
+def _lateral(screen: str) -> float:
+    """The car's y from the teleop screen ('... y +3.50 m'), or +inf before it shows."""
+    m = re.search(r"\by ([+-]\d+\.\d+) m", screen)
+    return float(m.group(1)) if m else float("inf")
+
+
 def _cmds(bag: Path, topic: str) -> list[tuple[float, float, float]]:
     from policy_tools.data.bag import decode, read_bag
 
@@ -62,11 +70,21 @@ def test_keyboard_in_a_terminal_drives_a_lane_change(tmp_path):
         while "you drive the LCV" not in tm.screen() or "run: running" not in tm.screen():
             assert time.monotonic() < deadline, tm.screen()
             time.sleep(0.2)
-        tm.keys("w", 1.0)  # accelerate for a second
+        # a steered car (kinematic single-track): hold Right until the screen shows the car 0.2 m out of
+        # its lane centre, then let go; the wheel self-centres and the assist takes the car into the lane
+        deadline = time.monotonic() + 15
+        while _lateral(tm.screen()) > W - 0.2:
+            assert time.monotonic() < deadline, tm.screen()
+            tm.keys("d", 0.12)
+        steered = tm.screen()
+        deadline = time.monotonic() + 15
+        while _lateral(tm.screen()) > W / 2:  # over the line
+            assert time.monotonic() < deadline, tm.screen()
+            time.sleep(0.1)
+        tm.keys("w", 0.1)  # a touch of throttle: held for 0.6 s, ramping at 8 m/s^3
         screen = tm.screen()
-        tm.keys("d", 1.2)  # steer right, toward the LKV's lane: 1.8 s with the 0.6 s hold, about 2.4 m
-        time.sleep(1.5)  # over the line by now: the lane-keeping assist takes the LCV into the new lane
-        tm.keys("q", 0.05)  # stop driving: the fallback holds the lane and decelerates gently
+        time.sleep(0.6)
+        tm.keys("q", 0.05)  # stop driving: the fallback holds the (new) lane and decelerates gently
         deadline = time.monotonic() + 40
         while not (tmp_path / "rc").exists():
             assert time.monotonic() < deadline, tm.screen()
@@ -75,9 +93,11 @@ def test_keyboard_in_a_terminal_drives_a_lane_change(tmp_path):
         stty = (tmp_path / "stty_after").read_text()
     finally:
         tm.close()
-    # the screen: speed, commands, gap, run status and the help line
-    for text in ("speed", "km/h", "command a_X", "a_Y", "gap to the LKV", "run: running", "w/Up accelerate"):
+    # the screen: speed, commands, steering, the lateral position and the road edge, gap, status, help
+    for text in ("speed", "km/h", "command a_X", "a_Y", "steering", "from its centre", "road edge",
+                 "gap to the LKV", "run: running", "w/Up accelerate"):
         assert text in screen, screen
+    assert re.search(r"steering -0\.[1-9]", steered), steered  # the wheel turned right (full lock: 0.86 deg)
     assert (tmp_path / "rc").read_text().strip() == "0", (out / "logs" / "lcv-teleop_keyboard.log").read_text()
     assert " icanon" in stty and " echo " in stty  # the terminal was put back
     summary = json.loads((out / "summary.json").read_text())
@@ -85,8 +105,8 @@ def test_keyboard_in_a_terminal_drives_a_lane_change(tmp_path):
     assert summary["driver_events"][-1]["state"] == "fallback" and "quit" in summary["driver_events"][-1]["reason"]
     cmds = _cmds(out, "/lcv/cmd")
     assert max(ax for _, ax, _ in cmds) > 2.0  # 'w': throttle, ramping at 8 m/s^3
-    assert min(ay for _, _, ay in cmds) == pytest.approx(-1.5)  # 'd': full right
-    assert min(ax for _, ax, _ in cmds) == pytest.approx(-1.0)  # the fallback's gentle deceleration
+    assert -1.5 <= min(ay for _, _, ay in cmds) < -0.5  # 'd': steered right, v^2 tan(delta) / L
+    assert cmds[-1][1] == pytest.approx(-1.0)  # the fallback's gentle deceleration
     from policy_tools.data.bag import decode, read_bag
 
     statuses = [decode(m).status[0].message for m in read_bag(out, {"/run/status"})]
@@ -111,6 +131,33 @@ def test_keyboard_in_a_terminal_drives_a_lane_change(tmp_path):
 
     assert main(["build-tpm", "--role", "lcv", "--bag", str(out), "--out", str(tmp_path / "tpm.npz")]) == 0
     assert TPM.load(tmp_path / "tpm.npz").provenance["sources"][0]["interactions"] == 1
+
+
+def test_a_person_steering_off_the_road_ends_the_run_off_road(tmp_path):
+    if not shutil.which("tmux"):
+        pytest.skip("tmux is not installed (apt-get install tmux)")
+    env = ros_env()
+    out = tmp_path / "offroad"
+    run = (f"bash {SCRIPT} --lkv sdp --lcv human --seed 1 --duration 20 --start-delay 1 --no-rrd --out {out}; "
+           f"echo $? > {tmp_path}/rc; sleep 120")
+    tm = Tmux(env, run)
+    try:
+        deadline = time.monotonic() + 60
+        while "you drive the LCV" not in tm.screen() or "run: running" not in tm.screen():
+            assert time.monotonic() < deadline, tm.screen()
+            time.sleep(0.2)
+        deadline = time.monotonic() + 30
+        while not (tmp_path / "rc").exists():  # steer left, away from the road, and keep steering
+            assert time.monotonic() < deadline, tm.screen()
+            tm.keys("a", 0.2)
+        time.sleep(0.3)
+    finally:
+        tm.close()
+    assert (tmp_path / "rc").read_text().strip() == "12"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["end_reason"] == "off_road" and summary["off_road"] == "lcv" and not summary["collision"]
+    assert summary["final"]["lcv"]["y"] > W + 1.0  # steered away to the left: its footprint crossed the edge at 6.25 m
+    assert not node_processes()
 
 
 class FakeRun:
@@ -198,7 +245,8 @@ def test_joystick_deadzone_deadman_and_fallback():
         assert run.status[-1] == "the person drives"
         run.joy_state = ([0.55, 0.0, 0.0, 0.0], [0, 0, 0, 0, 1])  # steer left beyond the dead-zone, let go of throttle
         ax, ay = run.hold(0.8)
-        assert ay == pytest.approx(1.5 * (0.55 - 0.1) / 0.9) and ax == pytest.approx(0.0)  # rescaled; coasting
+        # rescaled (0.5 of the range): the stick is the steering angle, 0.5 x 0.015 rad, a_Y = v^2 tan(delta) / L
+        assert ay == pytest.approx(12.0**2 * math.tan(0.5 * 0.015) / 2.578) and ax == pytest.approx(0.0)  # coasting
         run.joy_state = ([0.0, 1.0, 0.0, 0.0], [0, 0, 0, 0, 0])  # dead-man released: full throttle ignored
         ax, _ = run.hold(0.8)
         assert ax == pytest.approx(-1.0) and run.status[-1] == "dead-man button released"

@@ -38,6 +38,7 @@ options:
   --dt S                   simulation step, s (default 0.05)
   --decision-dt S          decision period, s (default 0.1)
   --vehicle-model M        point_mass (default), ks or st
+  --human-vehicle-model M  the model of a vehicle a person drives: ks (default: a steered car), st or point_mass
   --realtime [SPEED]       pace the clock to the wall clock (default lockstep; with a human driver, 1.0)
   --network                discover peers on the network (sets ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET)
   --start-delay S          hold step 0 for S wall seconds so observers are discovered (default 2)
@@ -47,7 +48,7 @@ EOF
 }
 
 LKV=sdp; LCV=sdp; LKV_POLICY=""; LCV_POLICY=""; SEED=0; CONDITION=nominal; OUT=""; DURATION=20.0
-DT=0.05; DECISION_DT=0.1; MODEL=point_mass; MODE=lockstep; SPEED=1.0; ONLY=all; START_DELAY=2.0
+DT=0.05; DECISION_DT=0.1; MODEL=point_mass; HUMAN_MODEL=ks; MODE=lockstep; SPEED=1.0; ONLY=all; START_DELAY=2.0
 RECORD=1; RRD=1; RERUN=""; ARGS="$*"; INPUT=keyboard; JOY_PUBLISHER=1
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -62,6 +63,7 @@ while [ $# -gt 0 ]; do
     --dt) DT="$2"; shift 2 ;;
     --decision-dt) DECISION_DT="$2"; shift 2 ;;
     --vehicle-model) MODEL="$2"; shift 2 ;;
+    --human-vehicle-model) HUMAN_MODEL="$2"; shift 2 ;;
     --realtime) MODE=realtime; if [[ "${2:-}" =~ ^[0-9.]+$ ]]; then SPEED="$2"; shift; fi; shift ;;
     --network) export ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET; shift ;;
     --only) ONLY="$2"; shift 2 ;;
@@ -77,6 +79,7 @@ while [ $# -gt 0 ]; do
 done
 case "$LKV" in sdp|idm|human) ;; *) echo "run_scenario.sh: --lkv must be sdp, idm or human, got '$LKV'" >&2; exit 64 ;; esac
 case "$LCV" in sdp|gt|human) ;; *) echo "run_scenario.sh: --lcv must be sdp, gt or human, got '$LCV'" >&2; exit 64 ;; esac
+case "$HUMAN_MODEL" in point_mass|ks|st) ;; *) echo "run_scenario.sh: --human-vehicle-model must be point_mass, ks or st, got '$HUMAN_MODEL'" >&2; exit 64 ;; esac
 case "$INPUT" in keyboard|joystick) ;; *) echo "run_scenario.sh: --input must be keyboard or joystick" >&2; exit 64 ;; esac
 HUMAN=""
 [ "$LKV" = human ] && HUMAN=lkv
@@ -179,7 +182,9 @@ for role in lkv lcv; do
   want "$role" || continue
   kind=$LKV; policy=$LKV_POLICY
   [ $role = lcv ] && { kind=$LCV; policy=$LCV_POLICY; }
-  start "$role-vehicle_dynamics" vehicle_dynamics -r "__ns:=/$role" "${COMMON[@]}" -p "vehicle_model:=$MODEL"
+  vmodel=$MODEL
+  [ "$kind" = human ] && vmodel=$HUMAN_MODEL
+  start "$role-vehicle_dynamics" vehicle_dynamics -r "__ns:=/$role" "${COMMON[@]}" -p "vehicle_model:=$vmodel"
   if [ "$kind" = human ]; then
     if [ "$INPUT" = keyboard ]; then  # on this terminal; its log (stderr) goes to the log file
       STDIO=tty start "$role-teleop_keyboard" teleop_keyboard -r "__ns:=/$role" "${COMMON[@]}"

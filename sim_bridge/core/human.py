@@ -4,15 +4,22 @@ safe fallback for when the person stops driving.  ROS-free: the teleop nodes fee
 * Longitudinal: the input asks for a fraction u_X in [-1, 1] of the limits (brake ``ax_min`` ... throttle
   ``ax_max``, by default the SDP policy's +-4 m/s^2); the command moves toward it at ``ramp`` m/s^3 and,
   with no input, decays to zero (coast) at the same rate.
-* Lateral (LCV): u_Y in [-1, 1] of ``ay_max`` (1.5 m/s^2) while the person steers; with no steering
-  input a lane-keeping assist (PD on the nearest lane centre, like a production lane-keeping system)
-  holds the vehicle in its lane, so a lane change is "steer until over the line, let go".
+* Lateral (LCV), a steered car (``steering``, the default): the person turns a steering wheel.  With
+  ``steer_input="rate"`` (the keyboard) a held Left/Right key turns it at ``steer_rate`` and, let go,
+  it returns to the centre at ``centre_rate`` (self-centring); with ``"angle"`` (a gamepad) the stick
+  is the steering angle (u_Y x ``steer_max``), reached at ``centre_rate``.  The angle (at most
+  ``steer_max``) becomes the kinematic single-track's lateral acceleration v^2 tan(delta) / wheelbase,
+  within +-``ay_max``, so a lane change is "steer over, steer back straight".  The lane-keeping assist
+  (PD on the nearest lane centre, like a production system) is an option (``lane_assist``): it steers
+  while the wheel is centred and untouched.  ``steering=False`` gives the earlier direct command:
+  u_Y x ``ay_max``, with the assist whenever there is no steering input.
 * Fallback: no input for ``input_timeout_s`` (0 disables), the input device gone (terminal closed,
   joystick unplugged) or the dead-man button released: decelerate gently (``fallback_decel``) and hold
   the lane.  :attr:`HumanDriver.fallback_reason` says why, for the run status.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from .drivers import Command, Observation
@@ -28,6 +35,13 @@ class HumanParams:
     lane_kd: float = 2.0  # 1/s (critically damped with kp = 1)
     input_timeout_s: float = 0.0  # no input for this long -> fallback (0: never, e.g. a keyboard)
     fallback_decel: float = 1.0  # m/s^2
+    steering: bool = True  # a steered car (False: u_Y commands a_Y directly)
+    steer_input: str = "rate"  # "rate": keys turn the wheel; "angle": the input is the angle (a stick)
+    steer_max: float = 0.015  # rad at the wheels (0.86 deg: 0.84 m/s^2 at 12 m/s, 1.5 at 16 m/s)
+    steer_rate: float = 0.015  # rad/s while a steering key is held (1 s to full lock)
+    centre_rate: float = 0.03  # rad/s: self-centring, and how fast a stick's angle is reached
+    wheelbase: float = 2.578  # m, the single-track model's (BMW 320i, commonroad-vehicle-models)
+    lane_assist: bool = False  # the lane-keeping assist steers while the wheel is centred and untouched
 
 
 @dataclass
@@ -47,6 +61,7 @@ class HumanDriver:
 
     def reset(self) -> None:
         self.ax = 0.0
+        self.steer = 0.0  # rad, the steering angle
         self.last_input_t: float | None = None
         self.input: HumanInput = HumanInput(0.0)
         self.device_lost = ""
@@ -99,5 +114,22 @@ class HumanDriver:
         if self.role != "lcv":
             return Command(self.ax)
         uy = self.input.uy
-        ay = self.lane_keeping(obs) if uy is None else min(max(uy, -1.0), 1.0) * self.p.ay_max
-        return Command(self.ax, ay)
+        if not self.p.steering:
+            ay = self.lane_keeping(obs) if uy is None else min(max(uy, -1.0), 1.0) * self.p.ay_max
+            return Command(self.ax, ay)
+        return Command(self.ax, self._steered(obs, uy, dt))
+
+    def _steered(self, obs: Observation, uy: float | None, dt: float) -> float:
+        p = self.p
+        if p.steer_input == "angle":
+            target = min(max(uy or 0.0, -1.0), 1.0) * p.steer_max
+            self.steer += min(max(target - self.steer, -p.centre_rate * dt), p.centre_rate * dt)
+        elif uy is not None:
+            self.steer += min(max(uy, -1.0), 1.0) * p.steer_rate * dt
+        else:
+            self.steer -= min(max(self.steer, -p.centre_rate * dt), p.centre_rate * dt)
+        self.steer = min(max(self.steer, -p.steer_max), p.steer_max)
+        if p.lane_assist and uy is None and self.steer == 0.0:
+            return self.lane_keeping(obs)
+        ay = obs.ego.vx**2 * math.tan(self.steer) / p.wheelbase
+        return min(max(ay, -p.ay_max), p.ay_max)

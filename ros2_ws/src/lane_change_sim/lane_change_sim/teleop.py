@@ -38,6 +38,8 @@ from .common import (
 class TeleopNode(Node):
     device = ""
     default_timeout = 0.0
+    steer_input = "rate"  # keys turn the wheel; a stick's axis is the angle ("angle")
+    default_lane_assist = True
 
     def __init__(self, name: str) -> None:
         super().__init__(name)
@@ -53,7 +55,14 @@ class TeleopNode(Node):
             ("ramp", "how fast the command follows the input, m/s^3", 0.1, 100.0),
             ("lane_kp", "lane-keeping assist gain on the lane offset, 1/s^2", 0.0, 10.0),
             ("lane_kd", "lane-keeping assist gain on the lateral speed, 1/s", 0.0, 10.0),
-            ("fallback_decel", "deceleration of the fallback, m/s^2", 0.0, 5.0))}
+            ("fallback_decel", "deceleration of the fallback, m/s^2", 0.0, 5.0),
+            ("steer_max", "largest steering angle, rad", 0.001, 0.6),
+            ("steer_rate", "how fast a held steering key turns the wheel, rad/s", 0.001, 1.0),
+            ("centre_rate", "self-centring rate, and how fast a stick's angle is reached, rad/s", 0.001, 1.0))}
+        p["steering"] = declare(self, "steering", True, "a steered car (false: the input commands a_Y directly)")
+        p["lane_assist"] = declare(self, "lane_assist", self.default_lane_assist,
+                                   "lane-keeping assist while the steering is centred and untouched")
+        p["steer_input"] = self.steer_input
         p["input_timeout_s"] = declare(self, "input_timeout_s", self.default_timeout,
                                        "no input for this long -> fallback (0 = never)", 0.0, 600.0)
         self.human = HumanDriver(self.role, HumanParams(**p))

@@ -72,6 +72,8 @@ class Mapping:
 class TeleopJoystick(TeleopNode):
     device = "joystick"
     default_timeout = 0.5
+    steer_input = "angle"  # the stick is the steering wheel: its axis is the steering angle
+    default_lane_assist = False
 
     def __init__(self) -> None:
         super().__init__("teleop_joystick")
@@ -88,7 +90,8 @@ class TeleopJoystick(TeleopNode):
         self.human.deadman_released = not m.enabled(joy)
         ux = m.axis(joy, m.throttle_axis, m.throttle_scale)
         uy = m.axis(joy, m.steer_axis, m.steer_scale)
-        # a centred stick is "no input" on that axis: coast, and the lane-keeping assist steers
+        # a centred stick is "no input" on that axis: coast, and the wheel is centred (the optional
+        # lane-keeping assist steers then)
         self.human.feed(HumanInput(now, ux if ux != 0.0 else None, uy if uy != 0.0 else None))
 
 

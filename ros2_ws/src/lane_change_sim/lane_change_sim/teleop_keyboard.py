@@ -1,10 +1,13 @@
 """teleop_keyboard: drive one vehicle from a terminal (``--ros-args -r __ns:=/lcv`` or ``/lkv``).
 
 Keys: ``w`` / Up accelerate, ``s`` / Down brake, space coast, ``a`` / Left and ``d`` / Right steer
-(LCV), ``q`` stop driving (the fallback takes over until the run ends).  A terminal reports key presses, not releases: a key counts as held while its
-presses (the terminal's key repeat) keep coming, and as released ``hold_s`` after the last one; the
-command then decays to zero (coast) and, without steering, the lane-keeping assist holds the lane.
-The screen shows speed, the commands, the gap to the other vehicle, the run status and a help line.
+(LCV: a held key turns the steering wheel; let go, it returns to the centre), ``q`` stop driving (the
+fallback takes over until the run ends).  A terminal reports key presses, not releases: a key counts as
+held while its presses (the terminal's key repeat) keep coming, and as released ``hold_s`` after the
+last one; the command then decays to zero (coast) and, with the wheel centred, the lane-keeping assist
+(``lane_assist``, on by default for the keyboard) holds the lane.  The screen shows speed, the
+commands, the steering angle, the lateral position in the lane and the distance to the road edge, the
+gap to the other vehicle, the run status and a help line.
 The terminal is put back as it was on exit, on Ctrl-C, on SIGTERM/SIGHUP and on a crash; a closed
 terminal makes the vehicle fall back to decelerating gently in its lane.
 """
@@ -127,8 +130,15 @@ class TeleopKeyboard(TeleopNode):
         lines = [f"lane_change_sim teleop_keyboard: you drive the {self.role.upper()}   t = {self.t_sim:6.2f} s"]
         if ego is not None:
             lines.append(f"speed {math.hypot(ego.vx, ego.vy) * 3.6:6.1f} km/h   command a_X {self.cmd.ax:+5.2f} m/s2"
-                         + (f"   a_Y {self.cmd.ay:+5.2f} m/s2" if self.role == "lcv" else "")
-                         + f"   lane offset y {ego.y:+5.2f} m")
+                         + (f"   a_Y {self.cmd.ay:+5.2f} m/s2   steering {math.degrees(self.human.steer):+5.2f} deg"
+                            if self.role == "lcv" else "")
+                         + f"   y {ego.y:+5.2f} m")
+            w = float(self.initial["lane_width"]) if self.initial else 3.5
+            shoulder = float(self.initial.get("shoulder", 1.0)) if self.initial else 1.0
+            lane = max(0, min(1, round(ego.y / w)))
+            lo, hi = -w / 2 - shoulder, 1.5 * w + shoulder
+            lines.append(f"lane {'LKV lane (right)' if lane == 0 else 'left lane'}: {ego.y - lane * w:+5.2f} m from its "
+                         f"centre (+ left)   road edge {min(ego.y - lo, hi - ego.y) - 0.9:5.2f} m away")
         if ego is not None and other is not None:
             gap = other.x - ego.x
             lines.append(f"gap to the {self.other.upper()}: {abs(gap):5.1f} m {'ahead' if gap > 0 else 'behind'}"
