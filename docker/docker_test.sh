@@ -60,31 +60,37 @@ unmount_under() {  # every mount left under $1 (dockerd's netns, a debootstrap's
     while read -r m; do umount -l "$m" 2>/dev/null; done
   return 0
 }
-cleanup() {
-  local rc=$?
+teardown() {  # $1: the exit status so far; removes everything this run made, whatever state it is in (idempotent)
   set +eu
-  trap - EXIT INT TERM HUP
-  [ -n "$POLICY_RC" ] && rm -f "$POLICY_RC"
+  [ -n "$POLICY_RC" ] && rm -f "$POLICY_RC"; POLICY_RC=""
   if [ -n "$DPID" ] && kill -0 "$DPID" 2>/dev/null; then
     if [ ${#COMPOSE[@]} -gt 0 ]; then timeout 120 "${COMPOSE[@]}" down -v --remove-orphans -t 5 >/dev/null 2>&1; fi
     local ids
     ids=$(timeout 30 "$DOCKER" ps -aq 2>/dev/null)  # the engine is ours alone: every container on it is this run's
     # shellcheck disable=SC2086
-    [ -n "$ids" ] && timeout 60 "$DOCKER" rm -f $ids >/dev/null 2>&1
+    [ -n "$ids" ] && timeout 120 "$DOCKER" rm -f $ids >/dev/null 2>&1
     timeout 30 "$DOCKER" network prune -f >/dev/null 2>&1
   fi
+  COMPOSE=()
   stop_engine
   unmount_under "$RUN_DIR"; unmount_under "$ROOTFS"; unmount_under "$DATA"
-  [ -n "$ROOTFS" ] && rm -rf "$ROOTFS"
-  [ -n "$RUN_DIR" ] && rm -rf "$RUN_DIR"
-  [ "$DATA_IS_TEMP" = 1 ] && rm -rf "$DATA"
+  [ -n "$ROOTFS" ] && rm -rf "$ROOTFS"; ROOTFS=""
+  [ -n "$RUN_DIR" ] && rm -rf "$RUN_DIR"; RUN_DIR=""
+  [ "$DATA_IS_TEMP" = 1 ] && rm -rf "$DATA"; DATA_IS_TEMP=0
   if [ -n "$BAGS" ] && [ -d "$BAGS" ]; then
-    if { [ "$rc" != 0 ] || [ "$FAILED" = 1 ]; } && [ -n "${TEST_ARTIFACTS:-}" ]; then
+    if { [ "$1" != 0 ] || [ "$FAILED" = 1 ]; } && [ -n "${TEST_ARTIFACTS:-}" ]; then
       mkdir -p "$TEST_ARTIFACTS" && rm -rf "$TEST_ARTIFACTS/docker-test" && cp -r "$BAGS" "$TEST_ARTIFACTS/docker-test" &&
         echo "docker-test: the runs' folders are kept in $TEST_ARTIFACTS/docker-test" >&2
     fi
     if [ "${LCS_KEEP_BAGS:-0}" = 1 ]; then echo "docker-test: bags kept in $BAGS" >&2; else rm -rf "$BAGS"; fi
   fi
+  BAGS=""
+  return 0
+}
+cleanup() {
+  local rc=$?
+  trap - EXIT INT TERM HUP
+  teardown "$rc"
   exit "$rc"
 }
 trap cleanup EXIT
@@ -122,6 +128,7 @@ if [ -d "$STATE" ] && { exec 9>"$STATE.lock"; } 2>/dev/null && flock -n 9; then
   DATA="$STATE"  # kept between runs: the base image and the build cache
 else
   DATA="$(mktemp -d /var/tmp/lcs-docker-data.XXXXXX)"; DATA_IS_TEMP=1
+  SUBNET="${LCS_SUBNET:-198.51.100.224/27}"  # the other run's bridge has the first one
   say "$STATE is in use by another run (or not writable): this run uses an engine data root of its own (cold)"
 fi
 echo '{}' >"$RUN_DIR/daemon.json"  # not the machine's /etc/docker/daemon.json
@@ -258,8 +265,10 @@ if [ -n "$CA" ]; then  # the CA bundle was used, not stored: no file of the imag
 fi
 # keep what this build used, nothing older: vfs stores every layer as a full copy (the image alone takes
 # about 3.5 times its size on disk)
+tp=$SECONDS
 timeout 120 "$DOCKER" image prune -f >/dev/null 2>&1 || true
 timeout 300 "$DOCKER" builder prune -f --filter "until=$(( SECONDS - tb + 120 ))s" >/dev/null 2>&1 || true
+say "removed older images and build cache ($(( SECONDS - tp )) s)"
 
 # ---- 4. one run in a container, checked on the host against the in-process core -------------------------
 mkdir -p "$REPO/bags"
@@ -340,8 +349,11 @@ mapfile -t runs < <(find "$BAGS/compose" -maxdepth 2 -name metadata.yaml -printf
   fail "the core container ran vehicle nodes"
 out=$("$PY" docker/check_run.py "${runs[0]}" --seed 7 --rc "$rc_core") || fail "the compose run (core exit $rc_core) is not the core's"
 say "compose: $out; /lkv/odom from lkv_host, /lcv/odom from lcv_host ($(( SECONDS - tb )) s)"
+tb=$SECONDS
 timeout 120 "${COMPOSE[@]}" down -v --remove-orphans -t 5 >/dev/null 2>&1 || fail "compose down failed"
 COMPOSE=()
-
+teardown 0
+set -eu
+say "stopped every container and the engine, removed what this run made ($(( SECONDS - tb )) s)"
 say "PASS in $(( SECONDS - T0 )) s (image build $BUILD_S s)"
 echo "docker-test: 3 passed, 0 failed"

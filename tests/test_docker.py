@@ -155,9 +155,10 @@ def test_compose_test_override_keeps_off_docker_defaults_and_private_ranges():
     (cfg,) = net["ipam"]["config"]
     default = re.fullmatch(r"\$\{LCS_SUBNET:-(.+)\}", cfg["subnet"]).group(1)
     script = DOCKER_TEST.read_text()
-    default_in_script = re.search(r'SUBNET="\$\{LCS_SUBNET:-([^}]+)\}"', script).group(1)
-    for s in (default, default_in_script):
-        assert ipaddress.ip_network(s).subnet_of(ipaddress.ip_network("198.51.100.0/24"))
+    in_script = re.findall(r'SUBNET="\$\{LCS_SUBNET:-([^}]+)\}"', script)  # this run's, and a concurrent run's
+    assert len(in_script) == 2 and not ipaddress.ip_network(in_script[0]).overlaps(ipaddress.ip_network(in_script[1]))
+    for s in (default, *in_script, re.search(r"--default-address-pool \"base=([^,]+),", script).group(1)):
+        assert ipaddress.ip_network(s).subnet_of(ipaddress.ip_network("198.51.100.0/24")), s
     assert set(override["services"]) == {"core", "lkv_host", "lcv_host"}
     for svc in override["services"].values():
         assert svc["environment"]["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SUBNET"
