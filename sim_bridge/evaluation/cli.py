@@ -173,17 +173,15 @@ def _figures(a, results, rows, cfg: ScenarioConfig, out: Path) -> None:
 
 def _sweeps(a, cfg: ScenarioConfig, out: Path) -> None:
     """Figs. 10-11: the swept vehicle's mean velocity profile over 50 seeds for each character weight."""
-    from policy_tools.defaults import cache_dir, config_path, solve_to_policy, tpm_path
+    from policy_tools.defaults import cached_policy, config_path, tpm_path
     from policy_tools.mdp import MDPConfig
     from policy_tools.tpm import TPM
 
     for role, weight in (("lkv", "alpha_agg"), ("lcv", "beta_agg")):
         curves = {}
         for w in (-0.02, -0.01, 0.0, 0.01, 0.02):
-            path = cache_dir() / f"sweep-{role}-{weight}-{w:+.3f}.npz"
-            if not path.is_file():
-                c = MDPConfig.load(config_path(role)).with_weights(**{weight: w})
-                solve_to_policy(c, TPM.load(tpm_path(role)), tpm_path(role), progress=False).save(path)
+            c = MDPConfig.load(config_path(role)).with_weights(**{weight: w})
+            path = cached_policy(c, TPM.load(tpm_path(role)))  # the same files as a policy-tools sweep's
             names = {"lkv": "sdp", "lcv": "sdp", role: f"sdp:{path}"}
             runs = [run_one(names["lkv"], names["lcv"], s, replace(cfg, condition="nominal"), keep_trace=True)
                     for s in range(a.seed, a.seed + 50)]
