@@ -121,9 +121,14 @@ def _cmd_solve(a: argparse.Namespace) -> int:
 
 
 def _cmd_inspect(a: argparse.Namespace) -> int:
+    import math
+
     from . import inspect as ins
     from .policy import Policy
 
+    bad = [v for v in a.at if not math.isfinite(v)]
+    if bad:
+        raise SystemExit(f"policy-tools inspect: --at {' '.join(map(str, a.at))}: every coordinate must be finite")
     kind = ins.file_kind(a.file)
     if kind == "tpm":
         t = TPM.load(a.file)
@@ -216,6 +221,7 @@ def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="policy-tools", description=__doc__)
     p.add_argument("--version", action="version", version=f"policy-tools {__version__}")
     p.add_argument("-v", "--verbose", action="store_true", help="log every file read and every skipped row")
+    p.add_argument("--debug", action="store_true", help="show the Python traceback of an error")
     sub = p.add_subparsers(dest="command", required=True)
 
     def sources(q: argparse.ArgumentParser, bags: bool = True, default: str = "") -> None:
@@ -339,7 +345,10 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
     try:
         return int(args.func(args) or 0)
-    except (DataError, ConfigError, ModelFileError, FileNotFoundError, SchedulerError, ZooError) as exc:
+    except (DataError, ConfigError, ModelFileError, FileNotFoundError, SchedulerError, ZooError, ValueError,
+            OSError) as exc:
+        if args.debug:
+            raise
         print(f"policy-tools {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

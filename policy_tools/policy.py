@@ -19,7 +19,7 @@ import numba as nb
 import numpy as np
 
 from . import npzfile
-from .mdp import MDPConfig
+from .mdp import STATE_NAMES, MDPConfig
 
 FORMAT = "lane-change-policy"
 VERSION = 1
@@ -115,6 +115,9 @@ class Policy:
         s = np.asarray(state, dtype=np.float64)
         if s.shape != (5,):
             raise ValueError(f"state must have 5 components [X_rel, Y_rel, vX_rel, vY_rel, v_int], got shape {s.shape}")
+        if not np.all(np.isfinite(s)):
+            bad = [f"{n}={v}" for n, v in zip(STATE_NAMES, s) if not np.isfinite(v)]
+            raise ValueError(f"state has non-finite components ({', '.join(bad)}): no action for it")
         out = np.empty(self.action_values.shape[1])
         self.last_clamped = _query(self._lo, self._step, self._n, s, self.table, self.action_values, self._linear, out)
         return out
@@ -122,6 +125,8 @@ class Policy:
     def actions(self, states) -> tuple[np.ndarray, np.ndarray]:
         """Batch look-up: (actions (N, k), clamped mask (N,))."""
         S = np.asarray(states, dtype=np.float64).reshape(-1, 5)
+        if not np.all(np.isfinite(S)):
+            raise ValueError(f"states hold non-finite values (rows {np.flatnonzero(~np.isfinite(S).all(axis=1))[:5].tolist()})")
         out = np.empty((len(S), self.action_values.shape[1]))
         clamped = np.empty(len(S), bool)
         for i in range(len(S)):

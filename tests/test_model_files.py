@@ -148,3 +148,13 @@ def test_lookup_nearest_linear_and_clamping():
     assert acts.shape == (2, 1) and clamped.tolist() == [False, True]
     with pytest.raises(ValueError, match="5 components"):
         p.action([0, 0, 0])
+
+
+def test_a_non_finite_state_is_refused_not_looked_up(policy_file):
+    _, p = policy_file
+    for mode in ("nearest", "linear"):
+        p.lookup = mode
+        with pytest.raises(ValueError, match=r"non-finite components \(y_rel=nan\)"):
+            p.action([0.0, float("nan"), 0.0, 0.0, 0.0])
+        with pytest.raises(ValueError, match="non-finite"):
+            p.actions([[0.0, 0.0, float("inf"), 0.0, 0.0]])
