@@ -51,6 +51,13 @@ LKV=sdp; LCV=sdp; LKV_POLICY=""; LCV_POLICY=""; SEED=0; CONDITION=nominal; OUT="
 DT=0.05; DECISION_DT=0.1; MODEL=point_mass; HUMAN_MODEL=ks; MODE=lockstep; SPEED=1.0; ONLY=all; START_DELAY=2.0
 RECORD=1; RRD=1; RERUN=""; ARGS="$*"; INPUT=keyboard; JOY_PUBLISHER=1
 while [ $# -gt 0 ]; do
+  case "$1" in  # an option that takes a value must have one (not the next option)
+    --lkv|--lcv|--lkv-policy|--lcv-policy|--seed|--condition|--out|--duration|--dt|--decision-dt|--vehicle-model|\
+    --human-vehicle-model|--only|--start-delay|--input|--rerun)
+      if [ $# -lt 2 ] || [[ "$2" == --* ]]; then
+        echo "run_scenario.sh: $1 needs a value (see --help)" >&2; exit 64
+      fi ;;
+  esac
   case "$1" in
     --lkv) LKV="$2"; shift 2 ;;
     --lcv) LCV="$2"; shift 2 ;;
@@ -80,6 +87,16 @@ done
 case "$LKV" in sdp|idm|human) ;; *) echo "run_scenario.sh: --lkv must be sdp, idm or human, got '$LKV'" >&2; exit 64 ;; esac
 case "$LCV" in sdp|gt|human) ;; *) echo "run_scenario.sh: --lcv must be sdp, gt or human, got '$LCV'" >&2; exit 64 ;; esac
 case "$HUMAN_MODEL" in point_mass|ks|st) ;; *) echo "run_scenario.sh: --human-vehicle-model must be point_mass, ks or st, got '$HUMAN_MODEL'" >&2; exit 64 ;; esac
+[[ "$SEED" =~ ^[0-9]+$ ]] || { echo "run_scenario.sh: --seed must be a non-negative integer, got '$SEED'" >&2; exit 64; }
+for part in ${ONLY//,/ }; do
+  case "$part" in all|core|lkv|lcv) ;; *) echo "run_scenario.sh: --only takes core, lkv, lcv (comma-separated) or all, got '$part'" >&2; exit 64 ;; esac
+done
+if [ -n "$LKV_POLICY" ] && [ "$LKV" != sdp ]; then
+  echo "run_scenario.sh: --lkv-policy is for an SDP LKV, but --lkv is $LKV" >&2; exit 64
+fi
+if [ -n "$LCV_POLICY" ] && [ "$LCV" != sdp ]; then
+  echo "run_scenario.sh: --lcv-policy is for an SDP LCV, but --lcv is $LCV" >&2; exit 64
+fi
 case "$INPUT" in keyboard|joystick) ;; *) echo "run_scenario.sh: --input must be keyboard or joystick" >&2; exit 64 ;; esac
 HUMAN=""
 [ "$LKV" = human ] && HUMAN=lkv
