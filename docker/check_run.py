@@ -17,7 +17,8 @@ from pathlib import Path
 import yaml
 
 TOL = 1e-9
-EXIT_CODE = {"completed": 0, "collision": 10, "timeout": 11}  # run_scenario.sh's exit status per end reason
+# run_scenario.sh's exit status per end reason
+EXIT_CODE = {"completed": 0, "collision": 10, "timeout": 11, "off_road": 12}
 
 
 class Failed(Exception):
@@ -92,8 +93,10 @@ def main(argv: list[str] | None = None) -> int:
               f"end_reason {summary['end_reason']} (container) != {direct['end_reason']} (core)")
         check(summary["steps"] == n, f"steps {summary['steps']} (container) != {n} (core)")
         if a.rc is not None:
-            check(a.rc == EXIT_CODE[direct["end_reason"]], f"run_scenario.sh exited {a.rc}, expected "
-                  f"{EXIT_CODE[direct['end_reason']]} ({direct['end_reason']})")
+            want = EXIT_CODE.get(direct["end_reason"])
+            check(want is not None, f"the core ended with {direct['end_reason']!r}, whose exit status this check "
+                  "does not know")
+            check(a.rc == want, f"run_scenario.sh exited {a.rc}, expected {want} ({direct['end_reason']})")
         worst = 0.0
         for role in ("lkv", "lcv"):
             for f in ("x", "y", "vx", "vy"):
