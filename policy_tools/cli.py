@@ -12,7 +12,7 @@ from .data.interactions import ExtractSettings
 from .data.tracks import DataError
 from .grid import Axis
 from .mdp import ConfigError, MDPConfig
-from .execution import SchedulerError
+from .execution import SCHEDULER_HELP, SchedulerError
 from .npzfile import ModelFileError
 from .zoo import ZooError
 from .tpm import DEFAULT_COND_AXES, DEFAULT_OUT_AX, DEFAULT_OUT_AY, TPM, Smoothing
@@ -316,9 +316,7 @@ def parser() -> argparse.ArgumentParser:
     w.add_argument("--out", type=Path, required=True, help="the zoo folder")
     w.add_argument("--lkv-config", type=Path, help="the LKV's base MDP configuration (default: the shipped lkv.yaml)")
     w.add_argument("--lcv-config", type=Path, help="the LCV's base MDP configuration (default: the shipped lcv.yaml)")
-    w.add_argument("--scheduler", default=None,
-                   help="where to solve: the local process pool (default), 'local' (a Dask LocalCluster) or "
-                        "tcp://HOST:PORT (a running Dask scheduler)")
+    w.add_argument("--scheduler", default=None, help=SCHEDULER_HELP)
     w.add_argument("--workers", type=int, default=0, help="processes of the local pool or LocalCluster (default: 2)")
     w.add_argument("--quiet", action="store_true", help="no progress bar")
     w.set_defaults(func=_cmd_sweep)

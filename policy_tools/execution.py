@@ -20,6 +20,9 @@ from contextlib import contextmanager
 from functools import partial
 from typing import Any, Callable, Iterable, Iterator
 
+#: the help text of every command's --scheduler
+SCHEDULER_HELP = ("where the jobs run: the local process pool (default), 'local' (a Dask LocalCluster) or "
+                  "tcp://HOST:PORT (a running Dask scheduler); the results are the same")
 RETRIES = 3
 CONNECT_TIMEOUT_S = 10
 

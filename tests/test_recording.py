@@ -120,7 +120,7 @@ def test_killed_recorder_leaves_a_readable_bag(tmp_path):
 
     env = ros_env()
     bag = tmp_path / "killed"
-    p = subprocess.Popen(["bash", str(SCRIPT), "--seed", "2", "--realtime", "1", "--out", str(bag)], env=env,
+    p = subprocess.Popen(["bash", str(SCRIPT), "--seed", "2", "--realtime", "0.25", "--out", str(bag)], env=env,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     meta = bag / "metadata.yaml"
     deadline = time.monotonic() + 60
@@ -131,7 +131,7 @@ def test_killed_recorder_leaves_a_readable_bag(tmp_path):
             flushed = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]["message_count"]
         except (OSError, TypeError, KeyError, yaml.YAMLError):
             pass
-    pid = next(int(ln.split()[0]) for ln in node_processes() if "mcap_recorder" in ln)
+    pid = next(int(ln.split()[0]) for ln in node_processes() if ln.split()[2].endswith("/mcap_recorder"))
     time.sleep(0.7)
     os.kill(pid, signal.SIGKILL)
     time.sleep(0.2)

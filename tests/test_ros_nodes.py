@@ -171,3 +171,56 @@ def test_two_hosts_over_a_veth(tmp_path, two_hosts):
         for f in ("x", "y", "vx", "vy"):
             assert summary["final"][role][f] == pytest.approx(direct["final"][role][f], abs=1e-9)
     assert not node_processes()
+
+
+@pytest.mark.parametrize("node, sig", [("scenario_supervisor", signal.SIGTERM), ("scenario_supervisor", signal.SIGKILL),
+                                       ("sim_clock", signal.SIGKILL), ("sim_clock", signal.SIGTERM)])
+def test_a_dying_supervisor_or_clock_is_a_fault_not_a_success(tmp_path, node, sig):
+    """SIGTERM or SIGKILL to scenario_supervisor or sim_clock mid-run: the script ends with exit status 20
+    and a summary.json naming that node, and every other process stopped (before: exit 0 and no summary
+    for the supervisor, a launcher waiting forever for the clock)."""
+    env = ros_env()
+    out = tmp_path / "run"
+    p = subprocess.Popen(["bash", str(SCRIPT), "--seed", "1", "--duration", "600", "--realtime", "0.2", "--no-rrd",
+                          "--out", str(out)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    pid = None
+    deadline = time.monotonic() + 60
+    while pid is None and time.monotonic() < deadline:
+        time.sleep(0.5)
+        if (out / "logs" / "scenario_supervisor.log").exists():
+            pid = next((int(ln.split()[0]) for ln in node_processes() if ln.split()[2].endswith(f"/{node}")), None)
+    assert pid is not None
+    time.sleep(5.0)  # the run is moving
+    os.kill(pid, sig)
+    rc = p.wait(timeout=60)
+    err = p.stderr.read()
+    assert rc == 20, err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["end_reason"] == "fault" and summary["node"] == node, summary
+    assert f"exit {0 if sig == signal.SIGTERM else 128 + sig}" in summary["fault"] and node in err
+    assert not node_processes()
+
+
+def test_a_second_run_on_the_same_domain_is_refused(tmp_path):
+    """Two runs started on one ROS_DOMAIN_ID: the second stops at start with a message naming the domain
+    and publishes nothing; the first completes as it would alone."""
+    env = ros_env()
+    first = subprocess.Popen(["bash", str(SCRIPT), "--seed", "7", "--no-rrd", "--start-delay", "4",
+                              "--out", str(tmp_path / "a")], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True)
+    deadline = time.monotonic() + 60
+    while not any("sim_clock" in ln for ln in node_processes()) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    time.sleep(2.0)  # the first run's clock and supervisor are discoverable
+    second = subprocess.run(["bash", str(SCRIPT), "--seed", "3", "--no-rrd", "--out", str(tmp_path / "b")], env=env,
+                            capture_output=True, text=True, timeout=120)
+    assert second.returncode == 2
+    assert f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}" in second.stderr and "another run" in second.stderr
+    assert first.wait(timeout=120) == 0, first.stderr.read()
+    alone = json.loads((tmp_path / "a" / "summary.json").read_text())
+    from sim_bridge.core.scenario import ScenarioConfig
+    from sim_bridge.evaluation.batch import run_one
+
+    core = run_one("sdp", "sdp", 7, ScenarioConfig())
+    assert alone["final"]["lcv"]["x"] == pytest.approx(core["final"]["lcv"]["x"], abs=1e-9)
+    assert not node_processes()

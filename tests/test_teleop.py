@@ -57,19 +57,29 @@ def _cmds(bag: Path, topic: str) -> list[tuple[float, float, float]]:
     return [(m.log_time * 1e-9, decode(m).accel.linear.x, decode(m).accel.linear.y) for m in read_bag(bag, {topic})]
 
 
-def test_keyboard_in_a_terminal_drives_a_lane_change(tmp_path):
+def _drive_lcv(env: dict[str, str], tmp_path: Path, out: Path, options: str = "", after: str = "") -> Tmux:
+    """A real-time run with the LCV on teleop_keyboard in tmux (its exit status lands in tmp_path/rc),
+    once the screen says the run is on."""
     if not shutil.which("tmux"):
         pytest.skip("tmux is not installed (apt-get install tmux)")
+    run = (f"bash {SCRIPT} --lkv sdp --lcv human --seed 1 --duration 20 --start-delay 1 {options} --out {out}; "
+           f"echo $? > {tmp_path}/rc; {after} sleep 120")
+    tm = Tmux(env, run)
+    deadline = time.monotonic() + 60
+    while "you drive the LCV" not in tm.screen() or "run: running" not in tm.screen():
+        if time.monotonic() > deadline:
+            screen = tm.screen()
+            tm.close()
+            raise AssertionError(screen)
+        time.sleep(0.2)
+    return tm
+
+
+def test_keyboard_in_a_terminal_drives_a_lane_change(tmp_path):
     env = ros_env()
     out = tmp_path / "human"
-    run = (f"bash {SCRIPT} --lkv sdp --lcv human --seed 1 --duration 20 --start-delay 1 --out {out}; "
-           f"echo $? > {tmp_path}/rc; stty -a > {tmp_path}/stty_after; sleep 120")
-    tm = Tmux(env, run)
+    tm = _drive_lcv(env, tmp_path, out, after=f"stty -a > {tmp_path}/stty_after;")
     try:
-        deadline = time.monotonic() + 60
-        while "you drive the LCV" not in tm.screen() or "run: running" not in tm.screen():
-            assert time.monotonic() < deadline, tm.screen()
-            time.sleep(0.2)
         # a steered car (kinematic single-track): hold Right until the screen shows the car 0.2 m out of
         # its lane centre, then let go; the wheel self-centres and the assist takes the car into the lane
         deadline = time.monotonic() + 15
@@ -134,18 +144,10 @@ def test_keyboard_in_a_terminal_drives_a_lane_change(tmp_path):
 
 
 def test_a_person_steering_off_the_road_ends_the_run_off_road(tmp_path):
-    if not shutil.which("tmux"):
-        pytest.skip("tmux is not installed (apt-get install tmux)")
     env = ros_env()
     out = tmp_path / "offroad"
-    run = (f"bash {SCRIPT} --lkv sdp --lcv human --seed 1 --duration 20 --start-delay 1 --no-rrd --out {out}; "
-           f"echo $? > {tmp_path}/rc; sleep 120")
-    tm = Tmux(env, run)
+    tm = _drive_lcv(env, tmp_path, out, "--no-rrd")
     try:
-        deadline = time.monotonic() + 60
-        while "you drive the LCV" not in tm.screen() or "run: running" not in tm.screen():
-            assert time.monotonic() < deadline, tm.screen()
-            time.sleep(0.2)
         deadline = time.monotonic() + 30
         while not (tmp_path / "rc").exists():  # steer left, away from the road, and keep steering
             assert time.monotonic() < deadline, tm.screen()

@@ -158,6 +158,13 @@ stop_all() {
 }
 trap 'stop_all; exit 130' INT TERM HUP
 
+fault_summary() {  # node exit-status: summary.json for a run whose judge (the supervisor) is gone
+  local why="stopped before the run ended (exit $2$( [ "$2" -gt 128 ] && echo ": killed by signal $(( $2 - 128 ))"))"
+  echo "run_scenario.sh: $1 $why" >&2
+  printf '{\n  "end_reason": "fault",\n  "fault": "%s %s",\n  "node": "%s",\n  "seed": %s\n}\n' \
+    "$1" "$why" "$1" "$SEED" > "$OUT/summary.json"
+}
+
 COMMON=(-p "dt:=$DT")
 abs_policy() {  # a relative policy file or zoo folder, made absolute (the nodes may run elsewhere)
   case "$1" in
@@ -177,23 +184,35 @@ for role in ${HUMAN//,/ }; do  # a person drives a vehicle of this host from the
     echo "run_scenario.sh: --input keyboard needs a terminal (or use --input joystick)" >&2; exit 64
   fi
 done
+if want core; then  # the clock first: it makes sure no other run uses this ROS domain before anything else starts
+  AWAIT=""
+  [ $RECORD = 1 ] && AWAIT=mcap_recorder
+  [ -n "$RERUN" ] && AWAIT="${AWAIT:+$AWAIT,}rerun_bridge"
+  start sim_clock sim_clock "${COMMON[@]}" -p "mode:=$MODE" -p "speed:=$SPEED" -p "t_max:=$DURATION" \
+    -p "hold_start_s:=$START_DELAY" -p "stats_file:=$OUT/clock_stats.json" -p "human:='$HUMAN'" \
+    -p "await_observers:='$AWAIT'" -p "ready_file:=$OUT/logs/.domain_checked"
+  for _ in $(seq 1 150); do
+    [ -e "$OUT/logs/.domain_checked" ] && break
+    if ! kill -0 "${PIDS[-1]}" 2>/dev/null; then
+      echo "run_scenario.sh: sim_clock could not start:" >&2
+      grep -hiE "error|exception" "$OUT/logs/sim_clock.log" | tail -n 3 >&2
+      stop_all; exit 2
+    fi
+    sleep 0.1
+  done
+fi
 RUN_TOPICS=/clock,/run/status,/run/initial_conditions,/lkv/odom,/lcv/odom,/lkv/accel,/lcv/accel,/lkv/cmd,/lcv/cmd
-AWAIT=""
 if want core && [ $RECORD = 1 ]; then
   start mcap_recorder mcap_recorder -p "out:=$OUT" -p "required_topics:=$RUN_TOPICS" \
     -p "run_args:='${ARGS//\'/}'"
-  AWAIT=mcap_recorder
 fi
 if want core && [ -n "$RERUN" ]; then
   start rerun_bridge rerun_bridge -p "sink:=$RERUN" -p "out:=$OUT/live.rrd"
-  AWAIT="${AWAIT:+$AWAIT,}rerun_bridge"
 fi
 if want core; then
   start scenario_supervisor scenario_supervisor "${COMMON[@]}" -p "seed:=$SEED" -p "condition:=$CONDITION" \
     -p "t_max:=$DURATION" -p "decision_dt:=$DECISION_DT" -p "vehicle_model:=$MODEL" -p "out:=$OUT" \
     -p "lkv_model:=$LKV${LKV_POLICY:+:$LKV_POLICY}" -p "lcv_model:=$LCV${LCV_POLICY:+:$LCV_POLICY}"
-  start sim_clock sim_clock "${COMMON[@]}" -p "mode:=$MODE" -p "speed:=$SPEED" -p "t_max:=$DURATION" \
-    -p "hold_start_s:=$START_DELAY" -p "stats_file:=$OUT/clock_stats.json" -p "human:='$HUMAN'" -p "await_observers:='$AWAIT'"
 fi
 for role in lkv lcv; do
   want "$role" || continue
@@ -234,10 +253,23 @@ while [ -z "$status" ]; do
       grep -hiE "error|exception" "$OUT/logs/$name.log" | tail -n 3 >&2
       status=2; break
     fi
-    if [ "$name" = scenario_supervisor ]; then status=$rc; break; fi
-    if [ "$name" = sim_clock ] && [ $rc = 20 ]; then  # a participant stopped answering
-      for _ in $(seq 1 30); do kill -0 "${PIDS[0]}" 2>/dev/null || break; sleep 0.1; done  # let the supervisor write
-      status=20; break
+    if [ "$name" = scenario_supervisor ]; then
+      if [ -f "$OUT/summary.json" ] && [[ " 0 10 11 12 20 " == *" $rc "* ]]; then
+        status=$rc
+      else  # killed, or stopped before it judged the run: a fault of that node, never a success
+        fault_summary scenario_supervisor "$rc"
+        status=20
+      fi
+      break
+    fi
+    if [ "$name" = sim_clock ]; then  # 20: a participant stopped answering; else the clock itself stopped
+      sup=""; for j in "${!NAMES[@]}"; do [ "${NAMES[$j]}" = scenario_supervisor ] && sup=${PIDS[$j]}; done
+      for _ in $(seq 1 30); do { [ -z "$sup" ] || ! kill -0 "$sup" 2>/dev/null; } && break; sleep 0.1; done  # let it write
+      if [ $rc = 20 ]; then status=20; break; fi
+      if [ -n "$sup" ] && kill -0 "$sup" 2>/dev/null; then  # the run is not over: nothing drives it any more
+        fault_summary sim_clock "$rc"
+        status=20; break
+      fi
     fi
   done
   if ! want core && [ -z "$status" ]; then

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from policy_tools.defaults import load_human_reference
+from policy_tools.execution import SCHEDULER_HELP
 
 from ..core.scenario import CONDITIONS, ScenarioConfig
 from . import report
@@ -73,9 +74,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-figures", action="store_true", help="write the tables only")
     p.add_argument("--sweeps", action="store_true",
                    help="also run the alpha_agg / beta_agg character sweeps of Figs. 10-11 (solves extra policies)")
-    p.add_argument("--scheduler", default=None,
-                   help="where the runs go: the local process pool (default), 'local' (a Dask LocalCluster) or "
-                        "tcp://HOST:PORT (a running Dask scheduler); results are identical")
+    p.add_argument("--scheduler", default=None, help=SCHEDULER_HELP)
     p.add_argument("--lkv-characters", default="", metavar="LIST",
                    help="character study: SDP LKV characters (conservative, neutral, aggressive, ZOO@alpha_agg=V, a "
                         "policy file), comma-separated; with --lcv-characters every combination runs (SDP vs SDP) and "
@@ -284,14 +283,13 @@ def add_calibrate_arguments(p: argparse.ArgumentParser) -> None:
                      "training folds and report it on held-out folds, beside the hand-picked defaults and the "
                      "baselines (calibration.json, calibration.md, <role>_calibrated.yaml).")
     add_human_arguments(p)
-    p.add_argument("--safety-scale", default="1,0.25,0.0625,0.015625",
-                   help="factors on both safety weights (a smaller factor is a larger safety cost; default 1,1/4,1/16,1/64)")
-    p.add_argument("--comfort", default="0.05,0.2",
-                   help="comfort weights to try (alpha_comf; beta_comf_x and beta_comf_y alike) (default 0.05,0.2)")
+    p.add_argument("--safety-scale", default="4,1,0.25",
+                   help="factors on both safety weights (a smaller factor is a larger safety cost; default 4,1,0.25)")
+    p.add_argument("--comfort", default="0.2,0.5,1",
+                   help="comfort weights to try (alpha_comf; beta_comf_x and beta_comf_y alike) (default 0.2,0.5,1); "
+                        "the hand-picked default candidate is always added")
     p.add_argument("--workers", type=int, default=2, help="solver processes sharing the cores (default 2)")
-    p.add_argument("--scheduler", default=None,
-                   help="where the solves go: the local process pool (default), 'local' (a Dask LocalCluster) or "
-                        "tcp://HOST:PORT (a running Dask scheduler)")
+    p.add_argument("--scheduler", default=None, help=SCHEDULER_HELP)
 
 
 def run_calibrate(a: argparse.Namespace) -> int:
@@ -318,6 +316,7 @@ def run_calibrate(a: argparse.Namespace) -> int:
     (a.out / "calibration.json").write_text(json.dumps(res, indent=2))
     cfg = yaml.safe_load(config_path(a.role).read_text())
     cfg["weights"].update(res["final_weights"])
+    cfg["name"] = f"{a.role}-calibrated"
     (a.out / f"{a.role}_calibrated.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
     lines = [f"# Calibration of the {a.role.upper()} SDP weights to {len(cases)} real interactions", "",
              f"{len(res['candidates'])} candidates x {len(res['folds'])} folds = {res['solves']} solves in "

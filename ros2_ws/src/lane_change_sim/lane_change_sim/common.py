@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import time
 from typing import Any, Callable
@@ -47,6 +48,20 @@ def stamp(k: int, dt_ns: int) -> Time:
 
 def step_of(t: Time, dt_ns: int) -> int:
     return round((t.sec * 1_000_000_000 + t.nanosec) / dt_ns)
+
+
+def refuse_a_second_run(node: Node, topic: str, what: str, wait_s: float = 1.5) -> None:
+    """Stop at start (before publishing anything) when another run's ``what`` already publishes ``topic``
+    on this ROS domain: two runs on one domain would mix their messages.  (A participant killed with
+    SIGKILL stays in the DDS graph until its lease runs out, 20 s with Fast DDS.)"""
+    end = time.monotonic() + wait_s  # discovery (its own threads) finds the domain's other participants
+    while time.monotonic() < end and not node.count_publishers(topic):
+        time.sleep(0.05)
+    if node.count_publishers(topic):
+        domain = os.environ.get("ROS_DOMAIN_ID", "0")
+        raise StartupError(f"{node.get_fully_qualified_name()}: another run's {what} already publishes {topic} on "
+                           f"ROS_DOMAIN_ID={domain}; two runs on one domain would mix their messages: give this run "
+                           f"another ROS_DOMAIN_ID (or stop the other run)")
 
 
 def dt_to_ns(dt: float) -> int:

@@ -32,6 +32,7 @@ from .common import (
     dt_to_ns,
     from_odometry,
     json_msg,
+    refuse_a_second_run,
     run,
     stamp,
     status_msg,
@@ -71,6 +72,7 @@ class ScenarioSupervisor(Node):
         self.exit_code = None
         self.status_pub = self.create_publisher(DiagnosticArray, "/run/status", RELIABLE)
         self.marker_pub = self.create_publisher(MarkerArray, "/run/markers", RELIABLE)
+        refuse_a_second_run(self, "/run/initial_conditions", "scenario_supervisor")
         init_pub = self.create_publisher(String, "/run/initial_conditions", LATCHED)
         init_pub.publish(json_msg({"seed": self.seed, "condition": condition, "lane_width": self.cfg.lane_width,
                                    "shoulder": self.cfg.shoulder,

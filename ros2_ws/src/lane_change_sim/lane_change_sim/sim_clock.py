@@ -33,6 +33,7 @@ from .common import (
     ROLES,
     declare,
     dt_to_ns,
+    refuse_a_second_run,
     run,
     stamp,
     status_msg,
@@ -68,6 +69,11 @@ class SimClock(Node):
         self.started = self.waiting_since = self.last_repeat = time.monotonic()
         self.created = self.started
         self.last_tick = time.monotonic()
+        ready_file = declare(self, "ready_file", "", "a file created once the clock has made sure that no other run "
+                                                    "uses this ROS domain ('' = none)")
+        refuse_a_second_run(self, "/clock", "sim_clock")
+        if ready_file:
+            Path(ready_file).touch()
         self.pub = self.create_publisher(Clock, "/clock", RELIABLE)
         self.status_pub = self.create_publisher(DiagnosticArray, "/sim_clock/status", RELIABLE)
         for r in ROLES:
