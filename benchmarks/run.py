@@ -263,9 +263,19 @@ def bench_calibration(lines: list[str]) -> None:
     lines.append("")
 
 
+def _cluster(workers: int):
+    import logging
+
+    from distributed import LocalCluster
+
+    return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                        host="127.0.0.1", silence_logs=logging.WARNING)
+
+
 def bench_dask(lines: list[str]) -> None:
-    """The execution layer: evaluation runs per second on the local process pool and on a Dask
-    LocalCluster (same jobs, same results), and sweep solves per minute with 1 and 2 Dask workers."""
+    """The execution layer: evaluation runs per second on the local process pool and on a running Dask
+    cluster of as many workers (same jobs, same results; the cluster's start-up timed apart), and sweep
+    solves per minute with 1 and 2 Dask workers."""
     import tempfile
 
     import yaml
@@ -276,16 +286,24 @@ def bench_dask(lines: list[str]) -> None:
     pairs, conds, runs = [("sdp", "sdp"), ("idm", "gt")], ["nominal", "harsh"], 1000
     run_batch(pairs, ["nominal"], 4, 0, progress=False)  # policies resolved and compiled
     lines += ["## Execution layer: process pool vs Dask", "",
-              "| job | runs (or solves) | wall s | per second (per minute) | ratio to the pool |", "|---|---|---|---|---|"]
-    rate = {}
-    for name, sched in (("process pool, 2 processes", None), ("Dask LocalCluster, 2 workers (incl. start-up)", "local")):
+              "| job | runs (or solves) | wall s | per second (per minute) | ratio |", "|---|---|---|---|---|"]
+    t = time.perf_counter()
+    pool = run_batch(pairs, conds, runs, 0, workers=2, progress=False)
+    t_pool = time.perf_counter() - t
+    lines.append(f"| evaluation, process pool of 2 | {4 * runs} | {t_pool:.1f} | {4 * runs / t_pool:.0f} runs/s | 1.00 |")
+    print(lines[-1], flush=True)
+    t = time.perf_counter()
+    with _cluster(2) as cluster:
+        t_start = time.perf_counter() - t
+        run_batch(pairs, ["nominal"], 20, 0, progress=False, scheduler=cluster.scheduler_address)  # workers load
         t = time.perf_counter()
-        res = run_batch(pairs, conds, runs, 0, workers=2, progress=False, scheduler=sched)
-        wall = time.perf_counter() - t
-        rate[name] = 4 * runs / wall
-        lines.append(f"| evaluation, {name} | {4 * runs} | {wall:.1f} | {rate[name]:.0f} runs/s | "
-                     f"{rate[name] / next(iter(rate.values())):.2f} |")
-        print(lines[-1], flush=True)
+        dask = run_batch(pairs, conds, runs, 0, progress=False, scheduler=cluster.scheduler_address)
+        t_dask = time.perf_counter() - t
+    same = all(a["final"] == b["final"] for k in pool for a, b in zip(pool[k], dask[k]))
+    lines.append(f"| evaluation, Dask LocalCluster of 2 workers (started in {t_start:.1f} s, not counted) | {4 * runs} | "
+                 f"{t_dask:.1f} | {4 * runs / t_dask:.0f} runs/s | {t_pool / t_dask:.2f} of the pool's throughput "
+                 f"(results identical: {same}) |")
+    print(lines[-1], flush=True)
     # solves: a sweep of 4 LKV characters on a 100k-state grid, nothing cached
     cfg = {"name": "lkv", "role": "lkv", "dt": 0.5, "gamma": 0.95,
            "grid": {"x_rel": [-30.0, 30.0, 16], "y_rel": [-0.5, 4.5, 6], "vx_rel": [-4.0, 4.0, 17],
@@ -293,11 +311,13 @@ def bench_dask(lines: list[str]) -> None:
            "weights": {"alpha_safe_x": 0.01, "alpha_safe_y": 0.0625, "alpha_comf": 0.05, "alpha_int": 0.02, "alpha_agg": 0.0}}
     base = None
     for workers in (1, 2):
-        with tempfile.TemporaryDirectory() as d:
+        with tempfile.TemporaryDirectory() as d, _cluster(workers) as cluster:
             (Path(d) / "lkv.yaml").write_text(yaml.safe_dump(cfg))
+            sweep(["lkv"], {"lkv": [0.03]}, {}, Path(d) / "warm", cluster.scheduler_address, None, False,
+                  {"lkv": Path(d) / "lkv.yaml"})  # numba compiled on the workers
             t = time.perf_counter()
-            sweep(["lkv"], {"lkv": [-0.02, -0.01, 0.01, 0.02]}, {}, Path(d) / "zoo", "local", workers, False,
-                  {"lkv": Path(d) / "lkv.yaml"})
+            sweep(["lkv"], {"lkv": [-0.02, -0.01, 0.01, 0.02]}, {}, Path(d) / "zoo", cluster.scheduler_address, None,
+                  False, {"lkv": Path(d) / "lkv.yaml"})
             wall = time.perf_counter() - t
         base = base or wall
         lines.append(f"| sweep, Dask LocalCluster, {workers} worker(s) | 4 solves | {wall:.1f} | "

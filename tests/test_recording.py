@@ -61,6 +61,15 @@ def test_two_independent_readers_agree_with_the_run(recorded):
                 steps.setdefault(round(ts / DT_NS), set()).add(raw)
         assert sorted(steps) == list(range(n)), t
         assert all(len(v) == 1 for v in steps.values()), f"{t}: a repeated step with other content"
+    # each driver's perceived opponent at every decision (every second step): nominal, so the truth, with a
+    # zero covariance
+    for r, other in (("lkv", "lcv"), ("lcv", "lkv")):
+        per = {round(ts / DT_NS): m for tp, ts, m, _ in msgs if tp == f"/{r}/perceived"}
+        assert conns[f"/{r}/perceived"].msgtype == "nav_msgs/msg/Odometry"
+        assert set(range(0, n - 1, 2)) <= set(per)
+        truth = {round(ts / DT_NS): m for tp, ts, m, _ in msgs if tp == f"/{other}/odom"}
+        k = max(k for k in per if k in truth)
+        assert per[k].pose.pose.position.x == truth[k].pose.pose.position.x and max(per[k].pose.covariance) == 0.0
     # log time is simulation time: each odometry is logged at its own stamp
     for tp, ts, m, _ in msgs:
         if tp.endswith("/odom"):
