@@ -14,6 +14,7 @@ numbers.  A task whose Dask worker dies is run again on another worker (up to ``
 from __future__ import annotations
 
 import logging
+import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
@@ -43,9 +44,10 @@ def check_scheduler(text: str | None) -> str | None:
 
 
 class _Local:
-    def __init__(self, workers: int, initializer: Callable | None, initargs: tuple) -> None:
+    def __init__(self, workers: int, initializer: Callable | None, initargs: tuple, start: str | None) -> None:
         self.workers = workers
-        self.pool = (ProcessPoolExecutor(workers, initializer=initializer, initargs=initargs)
+        ctx = multiprocessing.get_context(start) if start else None
+        self.pool = (ProcessPoolExecutor(workers, mp_context=ctx, initializer=initializer, initargs=initargs)
                      if workers > 1 else None)
         if self.pool is None and initializer:
             initializer(*initargs)
@@ -99,10 +101,12 @@ class _Dask:
 
 @contextmanager
 def executor(scheduler: str | None = None, workers: int | None = None, initializer: Callable | None = None,
-             initargs: tuple = ()):
-    """An object with ``map(fn, items)`` (results in input order) and ``workers``; see the module doc."""
+             initargs: tuple = (), start: str | None = None):
+    """An object with ``map(fn, items)`` (results in input order) and ``workers``; see the module doc.
+    ``start`` is the local pool's start method: ``forkserver`` for jobs that run numba's parallel
+    (OpenMP) kernels, since a process that already ran them cannot safely fork; default ``fork``."""
     scheduler = check_scheduler(scheduler)
-    ex = (_Local(workers or min(2, os.cpu_count() or 1), initializer, initargs) if scheduler is None
+    ex = (_Local(workers or min(2, os.cpu_count() or 1), initializer, initargs, start) if scheduler is None
           else _Dask(scheduler, workers, initializer, initargs))
     try:
         yield ex

@@ -28,8 +28,12 @@ LOOKUPS = ("nearest", "linear")
 
 @nb.njit(cache=True)
 def _query(lo, step, n, state, table, action_values, linear, out):
-    """Fill ``out`` with the action for ``state``; returns True if the state was clamped."""
-    clamped = False
+    """Fill ``out`` with the action for ``state``; returns 1 if the state was clamped, 0 if not, and 2
+    (``out`` untouched) if a component is not finite."""
+    for d in range(5):
+        if not np.isfinite(state[d]):
+            return 2
+    clamped = 0
     idx = np.empty(5, np.int64)
     frac = np.empty(5)
     for d in range(5):
@@ -37,10 +41,10 @@ def _query(lo, step, n, state, table, action_values, linear, out):
         hi = lo[d] + step[d] * (n[d] - 1)
         if q < lo[d]:
             q = lo[d]
-            clamped = True
+            clamped = 1
         elif q > hi:
             q = hi
-            clamped = True
+            clamped = 1
         if n[d] == 1:
             idx[d] = 0
             frac[d] = 0.0
@@ -115,11 +119,12 @@ class Policy:
         s = np.asarray(state, dtype=np.float64)
         if s.shape != (5,):
             raise ValueError(f"state must have 5 components [X_rel, Y_rel, vX_rel, vY_rel, v_int], got shape {s.shape}")
-        if not np.all(np.isfinite(s)):
+        out = np.empty(self.action_values.shape[1])
+        status = _query(self._lo, self._step, self._n, s, self.table, self.action_values, self._linear, out)
+        if status == 2:
             bad = [f"{n}={v}" for n, v in zip(STATE_NAMES, s) if not np.isfinite(v)]
             raise ValueError(f"state has non-finite components ({', '.join(bad)}): no action for it")
-        out = np.empty(self.action_values.shape[1])
-        self.last_clamped = _query(self._lo, self._step, self._n, s, self.table, self.action_values, self._linear, out)
+        self.last_clamped = status == 1
         return out
 
     def actions(self, states) -> tuple[np.ndarray, np.ndarray]:

@@ -75,7 +75,7 @@ def solve_many(jobs: list[Job], folder: Path, scheduler: str | None = None, work
     if todo:
         n = workers or (min(2, os.cpu_count() or 1) if scheduler is None else None)
         threads = max(1, (os.cpu_count() or 1) // (n or os.cpu_count() or 1))
-        with executor(scheduler, n if len(todo) > 1 or scheduler else 1, _init, (threads,)) as ex:
+        with executor(scheduler, n if len(todo) > 1 or scheduler else 1, _init, (threads,), start="forkserver") as ex:
             args = [(jobs[i].cfg, jobs[i].tpm, digests[id(jobs[i].tpm)],
                      sha256_of(jobs[i].tpm_file) if jobs[i].tpm_file else "",
                      jobs[i].tpm_file.name if jobs[i].tpm_file else "") for i in todo]

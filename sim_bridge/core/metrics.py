@@ -29,6 +29,11 @@ def footprint(x: float, y: float, yaw: float, length: float = LENGTH, width: flo
     return [(x + c * px - s * py, y + s * px + c * py) for px, py in ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw))]
 
 
+def lateral_half_extent(yaw: float, length: float = LENGTH, width: float = WIDTH) -> float:
+    """Half the extent across the road (y) of an oriented rectangle: its footprint spans y -+ this."""
+    return length / 2 * abs(math.sin(yaw)) + width / 2 * abs(math.cos(yaw))
+
+
 def _edge_normals(p: Polygon) -> list[tuple[float, float]]:
     """Unit normals of the first two edges (a rectangle's other two are parallel to them)."""
     out = []

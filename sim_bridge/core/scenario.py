@@ -156,8 +156,8 @@ class Trace:
             return self.end_reason
         lo, hi = self.cfg.road_edges
         for role, v in (("lkv", lkv), ("lcv", lcv)):
-            ys = [c[1] for c in metrics.footprint(v.x, v.y, v.yaw)]
-            if min(ys) < lo or max(ys) > hi:
+            half = metrics.lateral_half_extent(v.yaw)
+            if v.y - half < lo or v.y + half > hi:
                 self.off_road = role
                 self.end_reason = "off_road"
                 return self.end_reason

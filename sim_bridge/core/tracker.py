@@ -28,27 +28,37 @@ class TrackerSpec:
 
 
 class AxisFilter:
-    """One constant-velocity Kalman filter on (position, velocity) with both measured."""
+    """One constant-velocity Kalman filter on (position, velocity) with both measured (the 2 x 2 algebra
+    written out: it runs at every decision of every harsh run)."""
 
     def __init__(self, q: float, sigma_p: float, sigma_v: float) -> None:
         self.q = q
-        self.R = np.diag([sigma_p**2, sigma_v**2])
+        self.rp, self.rv = sigma_p**2, sigma_v**2
         self.x: np.ndarray | None = None
         self.P: np.ndarray | None = None
 
     def step(self, z: np.ndarray, dt: float) -> np.ndarray:
         """Predict over ``dt`` (none before the first measurement), update with ``z``; the estimate."""
+        zp, zv = float(z[0]), float(z[1])
         if self.x is None:
-            self.x, self.P = np.array(z, float), self.R.copy()
+            self.x, self.P = np.array([zp, zv]), np.diag([self.rp, self.rv])
             return self.x
-        F = np.array([[1.0, dt], [0.0, 1.0]])
-        Q = self.q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
-        x = F @ self.x
-        P = F @ self.P @ F.T + Q
-        K = P @ np.linalg.inv(P + self.R)
-        self.x = x + K @ (np.asarray(z, float) - x)
-        self.P = (np.eye(2) - K) @ P
-        self.P = (self.P + self.P.T) / 2
+        (a, b), (_, d) = self.P
+        q = self.q
+        # predict: x = F x, P = F P F' + Q
+        xp, xv = self.x[0] + dt * self.x[1], self.x[1]
+        a, b, d = a + 2 * dt * b + dt * dt * d + q * dt**3 / 3, b + dt * d + q * dt**2 / 2, d + q * dt
+        # update with H = I: K = P (P + R)^-1, x += K (z - x), P = (I - K) P
+        s11, s22 = a + self.rp, d + self.rv
+        det = s11 * s22 - b * b
+        k11, k12 = (a * s22 - b * b) / det, (b * s11 - a * b) / det
+        k21, k22 = (b * s22 - d * b) / det, (d * s11 - b * b) / det
+        ep, ev = zp - xp, zv - xv
+        self.x = np.array([xp + k11 * ep + k12 * ev, xv + k21 * ep + k22 * ev])
+        p11 = (1 - k11) * a - k12 * b
+        p12 = (1 - k11) * b - k12 * d
+        p22 = -k21 * b + (1 - k22) * d
+        self.P = np.array([[p11, p12], [p12, p22]])
         return self.x
 
 
