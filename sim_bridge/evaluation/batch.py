@@ -90,7 +90,7 @@ def run_batch(pairs: Iterable[tuple[str, str]], conditions: Iterable[str], runs:
     out: dict[tuple[str, str, str], list[dict[str, Any]]] = {(a, b, c): [] for a, b in pairs for c in conditions}
     bar = tqdm(total=len(pairs) * len(conditions) * runs, desc="evaluate", unit="run", disable=not progress)
     with executor(scheduler, workers) as ex:
-        chunk = max(1, min(50, runs // (4 * ex.workers) or 1))
+        chunk = max(1, min(50, runs // (4 * ex.workers) or 1))  # 50-run tasks: tried 25 and 250 on Dask, both slower
         jobs, keys = [], []
         for lkv, lcv in pairs:
             for cond in conditions:
