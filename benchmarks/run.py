@@ -313,8 +313,8 @@ def bench_dask(lines: list[str]) -> None:
     for workers in (1, 2):
         with tempfile.TemporaryDirectory() as d, _cluster(workers) as cluster:
             (Path(d) / "lkv.yaml").write_text(yaml.safe_dump(cfg))
-            sweep(["lkv"], {"lkv": [0.03]}, {}, Path(d) / "warm", cluster.scheduler_address, None, False,
-                  {"lkv": Path(d) / "lkv.yaml"})  # numba compiled on the workers
+            sweep(["lkv"], {"lkv": [0.03 + 0.01 * w for w in range(2 * workers)]}, {}, Path(d) / "warm",
+                  cluster.scheduler_address, None, False, {"lkv": Path(d) / "lkv.yaml"})  # numba compiled on every worker
             t = time.perf_counter()
             sweep(["lkv"], {"lkv": [-0.02, -0.01, 0.01, 0.02]}, {}, Path(d) / "zoo", cluster.scheduler_address, None,
                   False, {"lkv": Path(d) / "lkv.yaml"})

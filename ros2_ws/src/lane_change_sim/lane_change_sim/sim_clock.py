@@ -68,6 +68,7 @@ class SimClock(Node):
         self.exit_code = None
         self.started = self.waiting_since = self.last_repeat = time.monotonic()
         self.created = self.started
+        self.all_answered = False
         self.last_tick = time.monotonic()
         ready_file = declare(self, "ready_file", "", "a file created once the clock has made sure that no other run "
                                                     "uses this ROS domain ('' = none)")
@@ -120,6 +121,11 @@ class SimClock(Node):
             return
         if self.mode == "realtime" and self.k > 0 and time.monotonic() < self.first_tick + self.k * self.dt / self.speed:
             return  # an absolute schedule: t_k is due k dt / speed after step 0 left, so pacing does not drift
+        if self.k == 0 and not self.all_answered:
+            # the start hold counts from the moment every participant has answered step 0 (they start after
+            # this clock has checked the domain), so each of their subscribers gets the whole hold to match
+            self.all_answered = True
+            self.started = max(self.started, time.monotonic())
         if self.k == 0 and (self.awaited or time.monotonic() - self.started < self.hold_start):
             return
         if (self.k + 1) * self.dt > self.t_max + 1e-9:
