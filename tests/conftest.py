@@ -37,3 +37,17 @@ def small_config(role: str, **weights: float) -> dict:
         acts = {"ax": [-4.0, 4.0, 9], "ay": [-1.5, 1.5, 3]}
     w.update(weights)
     return {"role": role, "dt": 0.5, "gamma": 0.95, "grid": small_grid(role), "actions": acts, "weights": w}
+
+
+class ConstantLkv:
+    """A test LKV that keeps its speed and lane (a_X = 0)."""
+
+    role, name = "lkv", "constant"
+
+    def reset(self) -> None:
+        pass
+
+    def decide(self, obs):
+        from sim_bridge.core.drivers import Command
+
+        return Command(0.0)

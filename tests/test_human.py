@@ -75,17 +75,9 @@ def test_a_person_steers_a_lane_change_on_the_single_track_model():
     """In-process, the kinematic single-track car: Right held until the car's centre is 0.5 m into the
     lane change, then let go; the wheel self-centres and the assist settles the car in the LKV's lane.
     Released later (a slower person, up to 0.6 s) it still completes."""
-    from sim_bridge.core.drivers import Command
+    from conftest import ConstantLkv as Keep
+
     from sim_bridge.core.scenario import InitialConditions, ScenarioConfig, Simulation
-
-    class Keep:
-        role, name = "lkv", "keep"
-
-        def reset(self):
-            pass
-
-        def decide(self, o):
-            return Command(0.0)
 
     for delay in (0.0, 0.3, 0.6):
         class Person(HumanDriver):

@@ -146,14 +146,7 @@ def test_leaving_the_road_ends_the_run_off_road():
         def decide(self, obs):
             return Command(0.0, 1.0)
 
-    class Keep:
-        role, name = "lkv", "keep"
-
-        def reset(self):
-            pass
-
-        def decide(self, obs):
-            return Command(0.0)
+    from conftest import ConstantLkv as Keep
 
     cfg = ScenarioConfig()
     assert cfg.road_edges == (-2.75, 6.25)
