@@ -156,6 +156,63 @@ def _vm_interp(flat, idx, fm, one, fk, sk):
     return v
 
 
+@nb.njit(inline="always")
+def _vy_min(T_lv0, l):
+    lmin = T_lv0[l, 0]
+    for yi in range(1, T_lv0.shape[1]):
+        lmin = min(lmin, T_lv0[l, yi])
+    return lmin
+
+
+@nb.njit
+def _vy_reach(T_lv0, T_wl1):
+    """The most vY' nodes one state's inputs can reach."""
+    n = 1
+    for l in range(T_lv0.shape[0]):
+        lo = _vy_min(T_lv0, l)
+        hi = lo
+        for yi in range(T_lv0.shape[1]):
+            hi = max(hi, T_lv0[l, yi] + 1 if T_wl1[l, yi] != 0.0 else T_lv0[l, yi])
+        n = max(n, hi - lo + 1)
+    return n
+
+
+@nb.njit(inline="always")
+def _lkv_vy_weights(T_lv0, T_wl1, w_ax, w_ay, sup_w, sup_p, i, j, k, l, ns, wt):
+    """wt[opponent a_X, vY' node - lowest reachable] = the probability of reaching that vY' node, for the
+    LKV (whose vY' moves with the opponent's a_Y): the outcomes' vY' interpolation, summed once."""
+    lmin = _vy_min(T_lv0, l)
+    wt[:, :] = 0.0
+    for t in range(ns):
+        w = sup_w[i, j, k, t]
+        p = sup_p[i, j, k, t]
+        yi = w_ay[w]
+        l0 = T_lv0[l, yi] - lmin
+        fl = T_wl1[l, yi]
+        wt[w_ax[w], l0] += p * (1.0 - fl)
+        if fl != 0.0:
+            wt[w_ax[w], l0 + 1] += p * fl
+
+
+@nb.njit(inline="always")
+def _gather_add(flat, acc, idx, kfr, mf, frac, wx, NI, o0, o1, o2, o3, w0, w1, w2, w3, one, sku):
+    """acc[m] += the four X'/Y' corners' (weights w0..w3, offsets o0..o3) J at each state's (vX', v_int')."""
+    if frac:
+        for m in range(NI):
+            b = idx[wx, m]
+            f = kfr[wx, m]
+            fm = mf[m]
+            acc[m] += (w0 * _vm_interp(flat, b + o0, fm, one, f, sku) + w1 * _vm_interp(flat, b + o1, fm, one, f, sku)
+                       + w2 * _vm_interp(flat, b + o2, fm, one, f, sku) + w3 * _vm_interp(flat, b + o3, fm, one, f, sku))
+    else:
+        for m in range(NI):  # _vm_interp with fk = 0, written out
+            b = idx[wx, m]
+            fm = mf[m]
+            v0, v1, v2, v3 = flat[b + o0], flat[b + o1], flat[b + o2], flat[b + o3]
+            acc[m] += (w0 * (v0 + fm * (flat[b + o0 + one] - v0)) + w1 * (v1 + fm * (flat[b + o1 + one] - v1))
+                       + w2 * (v2 + fm * (flat[b + o2 + one] - v2)) + w3 * (v3 + fm * (flat[b + o3 + one] - v3)))
+
+
 @nb.njit(parallel=True, cache=True, fastmath=True)
 def _improve(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, w_ax, w_ay, sup_n, sup_w, sup_p,
              T_im0, T_wi1, g_state, g_act, gamma, policy, tie_tol, rows, out_v, out_pol, out_gap):
@@ -188,6 +245,7 @@ def _improve(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, 
         cur_q = np.empty(NI)
         off = np.empty(4, np.int64)
         wc = np.empty(4)
+        wt = np.empty((n_wax, _vy_reach(T_lv0, T_wl1)))
         for r in range(NY * NV * NVY):
             l = r % NVY
             k = (r // NVY) % NV
@@ -224,13 +282,30 @@ def _improve(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, 
                 w0, w1, w2, w3 = wc[0], wc[1], wc[2], wc[3]
                 for q in range(run):
                     dst[q] = w0 * r0[q] + w1 * r1[q] + w2 * r2[q] + w3 * r3[q]
+            if not vy_own:  # the LKV's vY' moves with the opponent's a_Y alone: its weights, once per row
+                _lkv_vy_weights(T_lv0, T_wl1, w_ax, w_ay, sup_w, sup_p, i, j, k, l, ns, wt)
             for axi in range(n_ax):
                 # h[vY' - lmin, v_int'] = sum over outcomes of p * (vX' interpolation) * slab; the LKV's
                 # vY' moves with the outcome, so it sums straight into its single row
                 hn = run if vy_own else NI
                 for q in range(hn):
                     h[q] = 0.0
-                for t in range(ns):
+                if not vy_own:
+                    for wx in range(n_wax):
+                        k0 = T_kv0[k, axi, wx] - kmin
+                        fk = T_wv1[k, axi, wx]
+                        for ck in range(2):
+                            wk = fk if ck else 1.0 - fk
+                            if wk == 0.0:
+                                continue
+                            for c in range(lmax - lmin + 1):
+                                pw = wt[wx, c] * wk
+                                if pw == 0.0:
+                                    continue
+                                o = (k0 + ck) * run + c * NI
+                                for m in range(NI):
+                                    h[m] += pw * slab[o + m]
+                for t in range(ns if vy_own else 0):
                     w = sup_w[i, j, k, t]
                     p = sup_p[i, j, k, t]
                     k0 = T_kv0[k, axi, w_ax[w]] - kmin
@@ -239,23 +314,10 @@ def _improve(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, 
                         wk = fk if ck else 1.0 - fk
                         if wk == 0.0:
                             continue
-                        if vy_own:
-                            src = slab[(k0 + ck) * run:(k0 + ck + 1) * run]
-                            pw = p * wk
-                            for q in range(run):
-                                h[q] += pw * src[q]
-                            continue
-                        l0 = T_lv0[l, w_ay[w]] - lmin
-                        fl = T_wl1[l, w_ay[w]]
-                        for cl in range(2):
-                            wl = fl if cl else 1.0 - fl
-                            if wl == 0.0:
-                                continue
-                            o = (k0 + ck) * run + (l0 + cl) * NI
-                            src = slab[o:o + NI]
-                            pw = p * wk * wl
-                            for m in range(NI):
-                                h[m] += pw * src[m]
+                        src = slab[(k0 + ck) * run:(k0 + ck + 1) * run]
+                        pw = p * wk
+                        for q in range(run):
+                            h[q] += pw * src[q]
                 for ayi in range(n_ay):
                     a = axi * n_ay + ayi
                     row0 = (T_lv0[l, ayi] - lmin) * NI if vy_own else 0
@@ -317,6 +379,7 @@ def _expect(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, w
         acc = np.empty(NI)
         mf = np.empty(NI)
         ayi_m = np.empty(NI, np.int64)
+        wt = np.empty((n_wax, _vy_reach(T_lv0, T_wl1)))
         flat = J.reshape(-1)
         for j in range(NY):
             for k in range(NV):
@@ -339,11 +402,28 @@ def _expect(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, w
                                 frac[wx] = True
                         acc[m] = 0.0
                         mf[m] = T_wi1[m, axi]
+                    if not vy_own:
+                        # the LKV: sum the opponent's a_Y outcomes into weights over the vY' nodes, per
+                        # opponent a_X (up to 5 nodes, against 5 outcomes of 2 corners each)
+                        _lkv_vy_weights(T_lv0, T_wl1, w_ax, w_ay, sup_w, sup_p, i, j, k, l, ns, wt)
+                        lmin = _vy_min(T_lv0, l)
+                        for wx in range(n_wax):
+                            for c in range(wt.shape[1]):
+                                pw = wt[wx, c]
+                                if pw == 0.0:
+                                    continue
+                                lo = (lmin + c) * NI
+                                _gather_add(flat, acc, idx, kfr, mf, frac[wx], wx, NI,
+                                            u(lo + off[0]), u(lo + off[1]), u(lo + off[2]), u(lo + off[3]),
+                                            pw * wc[0], pw * wc[1], pw * wc[2], pw * wc[3], one, sku)
+                        for m in range(NI):
+                            out_v[i, j, k, l, m] = c_self * J[i, j, k, l, m] + c_next * acc[m]
+                        continue
                     for t in range(ns):
                         w = sup_w[i, j, k, t]
                         p = sup_p[i, j, k, t]
                         wx = w_ax[w]
-                        if vy_own and not uniform_ay:
+                        if not uniform_ay:
                             # the LCV's own a_Y differs along the row: one state at a time
                             for m in range(NI):
                                 yi = ayi_m[m]
@@ -361,7 +441,7 @@ def _expect(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, w
                                                         + wc[2] * _vm_interp(flat, b + u(off[2]), fm, one, f, sku)
                                                         + wc[3] * _vm_interp(flat, b + u(off[3]), fm, one, f, sku))
                             continue
-                        yi = ayi_m[0] if vy_own else w_ay[w]
+                        yi = ayi_m[0]
                         l0 = T_lv0[l, yi]
                         fl = T_wl1[l, yi]
                         for cl in range(2):
@@ -370,22 +450,9 @@ def _expect(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, w
                                 continue
                             pw = p * wl
                             lo = (l0 + cl) * NI
-                            o0, o1, o2, o3 = u(lo + off[0]), u(lo + off[1]), u(lo + off[2]), u(lo + off[3])
-                            w0, w1, w2, w3 = pw * wc[0], pw * wc[1], pw * wc[2], pw * wc[3]
-                            if frac[wx]:
-                                for m in range(NI):
-                                    b = idx[wx, m]
-                                    f = kfr[wx, m]
-                                    fm = mf[m]
-                                    acc[m] += (w0 * _vm_interp(flat, b + o0, fm, one, f, sku) + w1 * _vm_interp(flat, b + o1, fm, one, f, sku)
-                                               + w2 * _vm_interp(flat, b + o2, fm, one, f, sku) + w3 * _vm_interp(flat, b + o3, fm, one, f, sku))
-                            else:
-                                for m in range(NI):  # _vm_interp with fk = 0, written out
-                                    b = idx[wx, m]
-                                    fm = mf[m]
-                                    v0, v1, v2, v3 = flat[b + o0], flat[b + o1], flat[b + o2], flat[b + o3]
-                                    acc[m] += (w0 * (v0 + fm * (flat[b + o0 + one] - v0)) + w1 * (v1 + fm * (flat[b + o1 + one] - v1))
-                                               + w2 * (v2 + fm * (flat[b + o2 + one] - v2)) + w3 * (v3 + fm * (flat[b + o3 + one] - v3)))
+                            _gather_add(flat, acc, idx, kfr, mf, frac[wx], wx, NI,
+                                        u(lo + off[0]), u(lo + off[1]), u(lo + off[2]), u(lo + off[3]),
+                                        pw * wc[0], pw * wc[1], pw * wc[2], pw * wc[3], one, sku)
                     for m in range(NI):
                         out_v[i, j, k, l, m] = c_self * J[i, j, k, l, m] + c_next * acc[m]
 
