@@ -102,7 +102,7 @@ def test_fallback_after_the_input_timeout_and_back():
     d.decide(obs(), 0.0)
     assert d.decide(obs(), 0.4).ax > 0 and not d.fallback_reason
     c = d.decide(obs(y=3.2, vy=0.1), 2.0)
-    assert "no input for 2.0 s" in d.fallback_reason
+    assert d.fallback_reason == "no input for more than 0.5 s"
     assert c.ax == pytest.approx(-1.0)  # gentle deceleration...
     assert c.ay == pytest.approx(-1.0 * (3.2 - W) * 1.0 - 2.0 * 0.1)  # ...holding the lane
     assert d.decide(obs(vx=0.05), 2.1).ax == pytest.approx(0.0)  # stopped: no reversing

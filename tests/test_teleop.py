@@ -259,7 +259,7 @@ def test_joystick_deadzone_deadman_and_fallback():
         run.joy_state = None  # the gamepad is unplugged: no more Joy messages
         ax, ay = run.hold(1.5)
         assert ax == pytest.approx(-1.0) and ay == 0.0
-        assert run.status[-1].startswith("no input for") and "limit 0.5 s" in run.status[-1]
+        assert run.status[-1] == "no input for more than 0.5 s"
     finally:
         run.close()
         node.terminate()

@@ -2,7 +2,8 @@
 # Start one lane-change scenario of the networked simulator, every node its own process, record it, wait
 # for the run to end, stop every process started here, and exit with the run's status:
 #   0 lane change completed, 10 collision, 11 time limit, 12 a vehicle left the road (off_road),
-#   20 a participant stopped answering,
+#   20 a fault: a participant was killed, crashed or stopped answering (summary.json names the node),
+#   21 the run ended, but an observer (mcap_recorder, rerun_bridge) failed: the bag or live view stops there,
 #   2 a node could not start (bad parameter, missing or mismatched policy file), 64 bad usage.
 #
 #   ros2_ws/launch/run_scenario.sh --lkv sdp|idm --lcv sdp|gt --seed 7 --out bags/run7
@@ -106,10 +107,13 @@ if [ -n "$HUMAN" ]; then
 fi
 [ -n "$OUT" ] || OUT="bags/$LKV-$LCV-$SEED-$(date +%Y%m%d-%H%M%S)"
 case "$RERUN" in ""|spawn|serve|connect|save) ;; *) echo "run_scenario.sh: --rerun must be spawn, serve, connect or save" >&2; exit 64 ;; esac
-if [ -e "$OUT/metadata.yaml" ] || ls "$OUT"/*.mcap >/dev/null 2>&1; then
-  echo "run_scenario.sh: $OUT already holds a bag; remove it or give another --out" >&2; exit 64
+if [ -e "$OUT/metadata.yaml" ] || [ -e "$OUT/summary.json" ] || ls "$OUT"/*.mcap >/dev/null 2>&1; then
+  echo "run_scenario.sh: $OUT already holds a run (a bag or summary.json); remove it or give another --out" >&2; exit 64
 fi
-mkdir -p "$OUT/logs"
+if [ -e "$OUT" ] && [ ! -d "$OUT" ]; then
+  echo "run_scenario.sh: --out $OUT is a file, not a folder" >&2; exit 64
+fi
+mkdir -p "$OUT/logs" 2>/dev/null || { echo "run_scenario.sh: --out $OUT: cannot create this folder (is a part of it a file?)" >&2; exit 64; }
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 if [ -z "${ROS_DOMAIN_ID:-}" ]; then  # a domain of its own, so that concurrent runs cannot cross-talk
   export ROS_DOMAIN_ID=$(( 100 + $$ % 100 ))
@@ -134,7 +138,7 @@ exe() {  # the command that runs executable $1
   fi
 }
 
-NAMES=(); PIDS=()
+NAMES=(); PIDS=(); OBSERVER_FAULTS=(); SCRIPT_FAULT=""
 start() {  # start NAME EXE ARGS...
   local name="$1" cmd
   cmd="$(exe "$2")" || exit 2
@@ -147,8 +151,9 @@ start() {  # start NAME EXE ARGS...
   fi
   NAMES+=("$name"); PIDS+=("$!")
 }
-stop_all() {
-  for pid in "${PIDS[@]}"; do kill -TERM "$pid" 2>/dev/null; done
+stop_all() {  # SIGCONT first: a stopped process handles SIGTERM only once it runs again
+  PIDS=($(for p in "${PIDS[@]}"; do [ "$p" != 0 ] && echo "$p"; done))  # 0: gone already (kill 0 is the whole group)
+  for pid in "${PIDS[@]}"; do kill -CONT "$pid" 2>/dev/null; kill -TERM "$pid" 2>/dev/null; done
   for _ in $(seq 1 30); do
     alive=0; for pid in "${PIDS[@]}"; do kill -0 "$pid" 2>/dev/null && alive=1; done
     [ $alive = 0 ] && break; sleep 0.1
@@ -158,11 +163,29 @@ stop_all() {
 }
 trap 'stop_all; exit 130' INT TERM HUP
 
-fault_summary() {  # node exit-status: summary.json for a run whose judge (the supervisor) is gone
-  local why="stopped before the run ended (exit $2$( [ "$2" -gt 128 ] && echo ": killed by signal $(( $2 - 128 ))"))"
-  echo "run_scenario.sh: $1 $why" >&2
-  printf '{\n  "end_reason": "fault",\n  "fault": "%s %s",\n  "node": "%s",\n  "seed": %s\n}\n' \
-    "$1" "$why" "$1" "$SEED" > "$OUT/summary.json"
+ros_name() {  # a process's name here (lkv-vehicle_dynamics, sim_clock) -> its ROS node name (/lkv/vehicle_dynamics)
+  case "$1" in lkv-*|lcv-*) echo "/${1/-//}" ;; *) echo "/$1" ;; esac
+}
+exit_text() {  # exit status -> what it means
+  if [ "$1" -gt 128 ]; then echo "exit $1: killed by signal $(( $1 - 128 ))"
+  elif [ "$1" = 1 ]; then echo "exit 1: crashed"
+  else echo "exit $1"; fi
+}
+fault_summary() {  # node fault-text: summary.json for a run that ended by a fault the supervisor could not judge
+  SCRIPT_FAULT=1
+  echo "run_scenario.sh: $1 $2" >&2
+  python3 - "$OUT/summary.json" "$1" "$2" "$SEED" <<'PY'
+import json, sys
+path, node, fault, seed = sys.argv[1:]
+try:  # the first judge of the run writes it
+    with open(path, "x") as f:
+        json.dump({"end_reason": "fault", "fault": f"{node} {fault}", "node": node, "seed": int(seed)}, f, indent=2)
+except FileExistsError:
+    pass
+PY
+}
+last_error() {  # the last error line of a node's log, for the message
+  grep -hiE "error|exception" "$OUT/logs/$1.log" 2>/dev/null | tail -n 1
 }
 
 COMMON=(-p "dt:=$DT")
@@ -190,13 +213,20 @@ if want core; then  # the clock first: it makes sure no other run uses this ROS 
   [ -n "$RERUN" ] && AWAIT="${AWAIT:+$AWAIT,}rerun_bridge"
   start sim_clock sim_clock "${COMMON[@]}" -p "mode:=$MODE" -p "speed:=$SPEED" -p "t_max:=$DURATION" \
     -p "hold_start_s:=$START_DELAY" -p "stats_file:=$OUT/clock_stats.json" -p "human:='$HUMAN'" \
-    -p "await_observers:='$AWAIT'" -p "ready_file:=$OUT/logs/.domain_checked"
+    -p "await_observers:='$AWAIT'" -p "ready_file:=$OUT/logs/.domain_checked" -p "fault_file:=$OUT/logs/clock_fault.json" \
+    -p "moving_file:=$OUT/logs/.moving"
   for _ in $(seq 1 150); do
     [ -e "$OUT/logs/.domain_checked" ] && break
     if ! kill -0 "${PIDS[-1]}" 2>/dev/null; then
-      echo "run_scenario.sh: sim_clock could not start:" >&2
-      grep -hiE "error|exception" "$OUT/logs/sim_clock.log" | tail -n 3 >&2
-      stop_all; exit 2
+      wait "${PIDS[-1]}"; rc=$?
+      if [ $rc = 2 ]; then
+        echo "run_scenario.sh: sim_clock could not start:" >&2
+        grep -hiE "error|exception" "$OUT/logs/sim_clock.log" | tail -n 3 >&2
+      else
+        fault_summary /sim_clock "stopped before the run started ($(exit_text $rc)) $(last_error sim_clock)"
+        rc=20
+      fi
+      stop_all; exit $rc
     fi
     sleep 0.1
   done
@@ -220,7 +250,10 @@ for role in lkv lcv; do
   [ $role = lcv ] && { kind=$LCV; policy=$LCV_POLICY; }
   vmodel=$MODEL
   [ "$kind" = human ] && vmodel=$HUMAN_MODEL
-  start "$role-vehicle_dynamics" vehicle_dynamics -r "__ns:=/$role" "${COMMON[@]}" -p "vehicle_model:=$vmodel"
+  watchdog=0.0  # real time moves on without a late command: the vehicle then drives itself safely
+  [ "$MODE" = realtime ] && watchdog=0.5
+  start "$role-vehicle_dynamics" vehicle_dynamics -r "__ns:=/$role" "${COMMON[@]}" -p "vehicle_model:=$vmodel" \
+    -p "cmd_timeout_s:=$watchdog"
   if [ "$kind" = human ]; then
     if [ "$INPUT" = keyboard ]; then  # on this terminal; its log (stderr) goes to the log file
       STDIO=tty start "$role-teleop_keyboard" teleop_keyboard -r "__ns:=/$role" "${COMMON[@]}"
@@ -243,21 +276,28 @@ while [ -z "$status" ]; do
     kill -0 "$pid" 2>/dev/null && continue
     wait "$pid"; rc=$?
     PIDS[$i]=0
-    if [ "$name" = mcap_recorder ] || [ "$name" = rerun_bridge ]; then  # the run goes on without them
-      [ $rc = 0 ] || echo "run_scenario.sh: $name stopped early (exit $rc; see $OUT/logs/$name.log)" >&2
-      [ "$name" = mcap_recorder ] && rec_died=$rc
-      continue
-    fi
-    if [ $rc = 1 ] || [ $rc = 2 ]; then  # a start-up error (2) or a crash (1): report it and stop the others
-      echo "run_scenario.sh: $name $([ $rc = 2 ] && echo "could not start" || echo "crashed"):" >&2
+    if [ $rc = 2 ]; then  # a start-up error (bad parameter, policy file): report it and stop the others
+      echo "run_scenario.sh: $name could not start:" >&2
       grep -hiE "error|exception" "$OUT/logs/$name.log" | tail -n 3 >&2
       status=2; break
+    fi
+    if [ "$name" = mcap_recorder ] || [ "$name" = rerun_bridge ]; then
+      if [ $rc != 0 ] && [ ! -e "$OUT/logs/.moving" ]; then  # the run was asked with it: it cannot start as asked
+        fault_summary "$(ros_name "$name")" "stopped before the run started ($(exit_text $rc)) $(last_error "$name")"
+        status=20; break
+      fi
+      if [ $rc != 0 ]; then  # the run goes on without it (20: it saw the clock stop, and closed its output)
+        echo "run_scenario.sh: $name stopped early ($(exit_text $rc); see $OUT/logs/$name.log)" >&2
+        OBSERVER_FAULTS+=("$(ros_name "$name") stopped before the run ended ($(exit_text $rc))")
+        [ "$name" = mcap_recorder ] && rec_died=$rc
+      fi
+      continue
     fi
     if [ "$name" = scenario_supervisor ]; then
       if [ -f "$OUT/summary.json" ] && [[ " 0 10 11 12 20 " == *" $rc "* ]]; then
         status=$rc
       else  # killed, or stopped before it judged the run: a fault of that node, never a success
-        fault_summary scenario_supervisor "$rc"
+        fault_summary /scenario_supervisor "stopped before the run ended ($(exit_text $rc)) $(last_error scenario_supervisor)"
         status=20
       fi
       break
@@ -265,11 +305,21 @@ while [ -z "$status" ]; do
     if [ "$name" = sim_clock ]; then  # 20: a participant stopped answering; else the clock itself stopped
       sup=""; for j in "${!NAMES[@]}"; do [ "${NAMES[$j]}" = scenario_supervisor ] && sup=${PIDS[$j]}; done
       for _ in $(seq 1 30); do { [ -z "$sup" ] || ! kill -0 "$sup" 2>/dev/null; } && break; sleep 0.1; done  # let it write
-      if [ $rc = 20 ]; then status=20; break; fi
-      if [ -n "$sup" ] && kill -0 "$sup" 2>/dev/null; then  # the run is not over: nothing drives it any more
-        fault_summary sim_clock "$rc"
+      if [ $rc = 20 ]; then  # the clock named who stopped answering; the supervisor reports it, unless it is the one
+        [ -f "$OUT/summary.json" ] || fault_summary "$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['node'])" \
+          "$OUT/logs/clock_fault.json")" "$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['fault'])" \
+          "$OUT/logs/clock_fault.json" | sed 's/^[^ ]* //')"
         status=20; break
       fi
+      if [ -n "$sup" ] && kill -0 "$sup" 2>/dev/null; then  # the run is not over: nothing drives it any more
+        fault_summary /sim_clock "stopped before the run ended ($(exit_text $rc)) $(last_error sim_clock)"
+        status=20; break
+      fi
+      continue
+    fi
+    if [ $rc != 0 ] && [ $rc != 20 ] && want core; then  # killed or crashed mid-run (0, 20: it saw the run end)
+      fault_summary "$(ros_name "$name")" "stopped before the run ended ($(exit_text $rc)) $(last_error "$name")"
+      status=20; break
     fi
   done
   if ! want core && [ -z "$status" ]; then
@@ -277,25 +327,48 @@ while [ -z "$status" ]; do
     [ $running = 0 ] && status=0
   fi
 done
-# the recorder closes the bag by itself at the end of the run; give it a moment, then check it did
+is_observer() { [ "$1" = mcap_recorder ] || [ "$1" = rerun_bridge ]; }
+if [ -n "${SCRIPT_FAULT:-}" ]; then  # this script judged the run: stop the participants before any other judge can
+  for i in "${!PIDS[@]}"; do
+    [ "${PIDS[$i]}" = 0 ] || is_observer "${NAMES[$i]}" || { kill -CONT "${PIDS[$i]}" 2>/dev/null; kill -TERM "${PIDS[$i]}" 2>/dev/null; }
+  done
+fi
+# the observers close their output by themselves at the end of the run: give them 5 s (woken, should
+# they be stopped), then stop them; one that had to be stopped missed the end of the run
 rec_rc=""
 for i in "${!PIDS[@]}"; do
-  [ "${NAMES[$i]}" = mcap_recorder ] || continue
-  pid=${PIDS[$i]}
-  if [ "$pid" = 0 ]; then rec_rc=${rec_died:-died}; continue; fi
-  for _ in $(seq 1 50); do kill -0 "$pid" 2>/dev/null || break; sleep 0.1; done
-  kill -0 "$pid" 2>/dev/null && { kill -TERM "$pid"; for _ in $(seq 1 50); do kill -0 "$pid" 2>/dev/null || break; sleep 0.1; done; }
-  wait "$pid"; rec_rc=$?; PIDS[$i]=0
+  name=${NAMES[$i]}; pid=${PIDS[$i]}
+  is_observer "$name" || continue
+  if [ "$pid" = 0 ]; then [ "$name" = mcap_recorder ] && rec_rc=${rec_died:-0}; continue; fi
+  for _ in $(seq 1 50); do { [ -n "${SCRIPT_FAULT:-}" ] || ! kill -0 "$pid" 2>/dev/null; } && break; sleep 0.1; done
+  if kill -0 "$pid" 2>/dev/null; then
+    kill -CONT "$pid"; kill -TERM "$pid"
+    for _ in $(seq 1 50); do kill -0 "$pid" 2>/dev/null || break; sleep 0.1; done
+    kill -0 "$pid" 2>/dev/null && kill -KILL "$pid"
+    [ "$status" = 20 ] || [ "$status" = 2 ] ||
+      OBSERVER_FAULTS+=("$(ros_name "$name") did not see the end of the run (stopped or behind): its output ends before it")
+  fi
+  wait "$pid"; rc=$?; PIDS[$i]=0
+  [ "$name" = mcap_recorder ] && rec_rc=$rc
 done
 PIDS=($(for p in "${PIDS[@]}"; do [ "$p" != 0 ] && echo "$p"; done))
 stop_all
 if [ -n "$rec_rc" ]; then
-  if [ "$rec_rc" != 0 ]; then  # killed or crashed: complete the bag from what it flushed
+  if [ "$rec_rc" != 0 ] && [ "$rec_rc" != 20 ] && [ "$rec_rc" != 143 ]; then  # killed or crashed: complete the bag from what it flushed
     echo "run_scenario.sh: the recorder did not close the bag ($rec_rc); reindexing $OUT" >&2
     $(exe bag_tools) reindex "$OUT" >&2
   fi
   if [ $RRD = 1 ]; then $(exe bag_tools) to-rrd "$OUT" -o "$OUT/run.rrd" >"$OUT/logs/to-rrd.log" 2>&1 ||
     echo "run_scenario.sh: could not write $OUT/run.rrd (see $OUT/logs/to-rrd.log)" >&2; fi
+fi
+if [ ${#OBSERVER_FAULTS[@]} -gt 0 ] && [ -f "$OUT/summary.json" ]; then  # the run's result stands; its record does not
+  python3 - "$OUT/summary.json" "${OBSERVER_FAULTS[@]}" <<'PY'
+import json, sys
+s = json.load(open(sys.argv[1]))
+s["observer_faults"] = [{"node": f.split(" ", 1)[0], "fault": f.split(" ", 1)[1]} for f in sys.argv[2:]]
+json.dump(s, open(sys.argv[1], "w"), indent=2, sort_keys=True)
+PY
+  [ "$status" = 20 ] || [ "$status" = 2 ] || status=21
 fi
 if [ -f "$OUT/summary.json" ]; then
   echo "run_scenario.sh: $(python3 -c "import json,sys; s=json.load(open(sys.argv[1])); print(f\"{s['end_reason']} after {s.get('duration', 0):.2f} s (seed {s['seed']})\")" "$OUT/summary.json"); wrote $OUT/summary.json"

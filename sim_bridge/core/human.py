@@ -23,6 +23,7 @@ import math
 from dataclasses import dataclass
 
 from .drivers import Command, Observation
+from .vehicle import VehicleState
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,22 @@ class HumanInput:
     t: float
     ux: float | None = None
     uy: float | None = None
+
+
+def lane_keeping(ego: VehicleState, lane_width: float, p: HumanParams) -> float:
+    """The lane-keeping assist's lateral command: a PD law towards the nearest lane centre (y = 0, w)."""
+    y_lane = lane_width * max(0, round(ego.y / lane_width))
+    ay = -p.lane_kp * (ego.y - y_lane) - p.lane_kd * ego.vy
+    return min(max(ay, -p.ay_max), p.ay_max)
+
+
+def fallback_command(ego: VehicleState, lane_width: float, ax: float, dt: float, p: HumanParams,
+                     lateral: bool = True) -> Command:
+    """The safe behaviour when nobody drives: from the current command ``ax``, ramp (``p.ramp``) down to a
+    gentle deceleration (``p.fallback_decel``; none once stopped) and hold the nearest lane (``lateral``)."""
+    target = -p.fallback_decel if ego.vx > 0.1 else 0.0
+    ax = target if ax <= target else max(target, ax - p.ramp * dt)
+    return Command(ax, lane_keeping(ego, lane_width, p) if lateral else 0.0)
 
 
 class HumanDriver:
@@ -86,17 +103,15 @@ class HumanDriver:
             return self.device_lost
         if self.deadman_released:
             return "dead-man button released"
-        if self.p.input_timeout_s > 0:
-            since = self.last_input_t if self.last_input_t is not None else 0.0
-            if t - since > self.p.input_timeout_s:
-                return f"no input for {t - since:.1f} s (limit {self.p.input_timeout_s:g} s)"
+        if self.p.input_timeout_s > 0:  # a steady text: it names the state, not how long it has lasted
+            if self.last_input_t is None:
+                return f"no input yet (input_timeout_s {self.p.input_timeout_s:g})"
+            if t - self.last_input_t > self.p.input_timeout_s:
+                return f"no input for more than {self.p.input_timeout_s:g} s"
         return ""
 
     def lane_keeping(self, obs: Observation) -> float:
-        w = obs.lane_width
-        y_lane = w * max(0, round(obs.ego.y / w))  # the nearest lane centre (lanes at y = 0, w)
-        ay = -self.p.lane_kp * (obs.ego.y - y_lane) - self.p.lane_kd * obs.ego.vy
-        return min(max(ay, -self.p.ay_max), self.p.ay_max)
+        return lane_keeping(obs.ego, obs.lane_width, self.p)
 
     def decide(self, obs: Observation, t: float) -> Command:
         """The command at time ``t`` (wall or simulation time, the same clock as the inputs)."""
@@ -104,9 +119,9 @@ class HumanDriver:
         self.t_prev = t
         step = self.p.ramp * dt
         if self._reason(t):
-            target = -self.p.fallback_decel if obs.ego.vx > 0.1 else 0.0
-            self.ax = target if self.ax <= target else max(target, self.ax - step)
-            return Command(self.ax, self.lane_keeping(obs) if self.role == "lcv" else 0.0)
+            cmd = fallback_command(obs.ego, obs.lane_width, self.ax, dt, self.p, lateral=self.role == "lcv")
+            self.ax = cmd.ax
+            return cmd
         ux = self.input.ux
         target = 0.0 if ux is None else (ux * self.p.ax_max if ux >= 0 else -ux * self.p.ax_min)
         self.ax += min(max(target - self.ax, -step), step)

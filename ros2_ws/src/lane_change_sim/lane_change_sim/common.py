@@ -139,13 +139,50 @@ def status_state(d: DiagnosticArray) -> str:
 END_STATES = ("collision", "completed", "timeout", "fault")
 
 
+def watch_clock(node: Node, on_stop: Callable[[str], None]) -> None:
+    """Call ``on_stop(message)`` once when ``/clock``, seen at least once, has been silent for the node's
+    ``clock_timeout_s`` wall seconds.  The clock publishes every step and repeats a step every 0.5 s while it
+    waits for an answer, so a silent clock has stopped (killed, stopped, or its host is gone)."""
+    from rclpy.clock import Clock as RclClock
+    from rclpy.clock import ClockType
+    from rosgraph_msgs.msg import Clock
+
+    timeout = declare(node, "clock_timeout_s", 5.0, "wall time without /clock after which the clock counts as "
+                      "stopped and this node ends", 1.0, 600.0)
+    state = {"last": None, "done": False, "checked": time.monotonic()}
+
+    def on_clock(_msg: Clock) -> None:
+        state["last"] = time.monotonic()
+
+    def check() -> None:
+        now = time.monotonic()
+        if now - state["checked"] > 1.0 and state["last"] is not None:  # this node itself was stopped or starved:
+            state["last"] = max(state["last"], now)  # its backlog comes first, then the clock gets a full timeout
+        state["checked"] = now
+        if state["done"] or state["last"] is None:
+            return
+        silent = now - state["last"]
+        if silent > timeout:
+            state["done"] = True
+            on_stop(f"/sim_clock stopped: no /clock for {silent:.1f} s (clock_timeout_s {timeout:g})")
+    node.create_subscription(Clock, "/clock", on_clock, RELIABLE)
+    node.create_timer(0.1, check, clock=RclClock(clock_type=ClockType.STEADY_TIME))
+
+
 def stop_on_run_end(node: Node) -> None:
-    """Make ``node`` exit (code 0) once the supervisor or the clock reports the end of the run."""
+    """Make ``node`` exit once the supervisor or the clock reports the end of the run (code 0), or once
+    the clock has stopped (code 20, the fault's code: it logs why)."""
     def on_status(d: DiagnosticArray) -> None:
         if status_state(d) in END_STATES and getattr(node, "exit_code", None) is None:
             node.exit_code = 0
+
+    def on_clock_stop(message: str) -> None:
+        if getattr(node, "exit_code", None) is None:
+            node.get_logger().error(f"{message}; ending")
+            node.exit_code = EXIT_CODES["fault"]
     node.create_subscription(DiagnosticArray, "/run/status", on_status, RELIABLE)
     node.create_subscription(DiagnosticArray, "/sim_clock/status", on_status, RELIABLE)
+    watch_clock(node, on_clock_stop)
 
 
 def report_ready(node: Node, is_ready: Callable[[], bool]) -> None:

@@ -38,6 +38,7 @@ from .common import (
     status_msg,
     status_state,
     step_of,
+    watch_clock,
 )
 
 
@@ -82,6 +83,7 @@ class ScenarioSupervisor(Node):
             self.create_subscription(AccelStamped, f"/{r}/accel", lambda m, r=r: self._on_accel(r, m), RELIABLE)
             self.create_subscription(AccelStamped, f"/{r}/cmd", lambda m, r=r: self._on_cmd(r, m), RELIABLE)
         self.create_subscription(DiagnosticArray, "/sim_clock/status", self._on_clock_status, RELIABLE)
+        watch_clock(self, lambda message: self._finish("fault", self.k, message, node="/sim_clock"))
         # human drivers report when they fall back to the safe behaviour (and when the person is back)
         self.driver_state: dict[str, str] = {}
         self.driver_events: list[dict] = []
@@ -135,9 +137,10 @@ class ScenarioSupervisor(Node):
 
     def _on_clock_status(self, d: DiagnosticArray) -> None:
         if status_state(d) == "fault" and self.exit_code is None:
-            self._finish("fault", self.k, d.status[0].message)
+            node = next((kv.value for kv in d.status[0].values if kv.key == "node"), "")
+            self._finish("fault", self.k, d.status[0].message, node=node)
 
-    def _finish(self, reason: str, k: int, message: str = "") -> None:
+    def _finish(self, reason: str, k: int, message: str = "", node: str = "") -> None:
         self.trace.end_reason = self.trace.end_reason or reason
         meta = {"seed": self.seed, "models": self.models, "initial": vars(self.ic), "source": "ros2"}
         if self.trace.t:
@@ -145,12 +148,17 @@ class ScenarioSupervisor(Node):
         else:
             summary = {**meta, "end_reason": reason}
         if reason == "fault":
-            summary["end_reason"], summary["fault"] = "fault", message
+            summary["end_reason"], summary["fault"], summary["node"] = "fault", message, node
         if self.driver_events:
             summary["driver_events"] = self.driver_events
         if self.out:
             Path(self.out).mkdir(parents=True, exist_ok=True)
-            (Path(self.out) / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True))
+            try:  # the first judge of the run writes it: the launcher may have found a fault first
+                with open(Path(self.out) / "summary.json", "x") as f:
+                    f.write(json.dumps(summary, indent=2, sort_keys=True))
+            except FileExistsError:
+                self.get_logger().warning(f"{self.out}/summary.json exists already (the launcher judged the run); "
+                                          "not overwritten")
         off = f" (the {self.trace.off_road.upper()} left the road)" if reason == "off_road" else ""
         msg = message or f"run ended: {reason} at t = {k * self.cfg.dt:.2f} s{off}"
         self._status(k, reason, msg)

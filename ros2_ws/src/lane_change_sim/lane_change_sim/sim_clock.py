@@ -13,6 +13,7 @@ with code 20.  When the supervisor reports the end of the run, the clock exits w
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
@@ -60,6 +61,10 @@ class SimClock(Node):
         observers = declare(self, "await_observers", "", "comma-separated observer nodes (mcap_recorder, "
                             "rerun_bridge) that step 0 is held for until they report on /observers/ready")
         self.stats_file = declare(self, "stats_file", "", "write steps, wall time and steps/s here at the end ('' = no)")
+        self.fault_file = declare(self, "fault_file", "", "on a fault, write it (JSON: fault, node) here, for a launcher "
+                                  "whose supervisor may be the node that stopped ('' = no)")
+        self.moving_file = declare(self, "moving_file", "", "a file created when step 0 ends (the run moves) ('' = none)")
+        self.owner_names: dict[str, str] = {}  # topic -> the nodes publishing it, looked up once all have answered
         self.dt_ns = dt_to_ns(self.dt)
         humans = {h.strip() for h in human.split(",") if h.strip()}
         self.topics = [f"{r}/odom" for r in ROLES] + [f"{r}/cmd" for r in ROLES if r not in humans] + ["run/status"]
@@ -69,7 +74,7 @@ class SimClock(Node):
         self.started = self.waiting_since = self.last_repeat = time.monotonic()
         self.created = self.started
         self.all_answered = False
-        self.last_tick = time.monotonic()
+        self.last_tick = self.last_check = time.monotonic()
         ready_file = declare(self, "ready_file", "", "a file created once the clock has made sure that no other run "
                                                     "uses this ROS domain ('' = none)")
         refuse_a_second_run(self, "/clock", "sim_clock")
@@ -126,12 +131,19 @@ class SimClock(Node):
             # this clock has checked the domain), so each of their subscribers gets the whole hold to match
             self.all_answered = True
             self.started = max(self.started, time.monotonic())
+            for t in self.topics:
+                infos = self.get_publishers_info_by_topic("/" + t)
+                names = sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in infos})
+                if names:
+                    self.owner_names[t] = ",".join(names)
         if self.k == 0 and (self.awaited or time.monotonic() - self.started < self.hold_start):
             return
         if (self.k + 1) * self.dt > self.t_max + 1e-9:
             return
         if self.k == 0:
             self.first_tick = time.monotonic()
+            if self.moving_file:
+                Path(self.moving_file).touch()
         self.k += 1
         self.last_tick = time.monotonic()
         self.waiting_since = self.last_tick
@@ -148,17 +160,34 @@ class SimClock(Node):
     def _watchdog(self) -> None:
         if self.exit_code is not None:
             return
+        now = time.monotonic()
+        if now - self.last_check > 1.0:  # the clock itself was stopped or starved: answers may be queued
+            self.waiting_since = max(self.waiting_since, now)
+        self.last_check = now
         self._try_advance()
         waited = time.monotonic() - self.waiting_since
         limit = self.startup_timeout if self.k == 0 else self.answer_timeout
+        if self.k == 0 and self.count_publishers("/clock") > 1:  # started together with another run
+            domain = os.environ.get("ROS_DOMAIN_ID", "0")
+            self.get_logger().error(f"another run's sim_clock publishes /clock on ROS_DOMAIN_ID={domain} too (two runs "
+                                    "started together): stopping before the run moves; give each run its own "
+                                    "ROS_DOMAIN_ID")
+            self.exit_code = EXIT_CODES["error"]
+            return
         if waited > limit:
             missing = [t for t, s in self.seen.items() if s < self.k]
-            names = ", ".join([f"{OWNERS[t]} ({'/' + t})" for t in missing]
+            # every answer of a step needs both vehicles' states: a vehicle that did not move holds up the
+            # others, so it alone is named
+            missing = [t for t in missing if t.endswith("/odom")] or missing
+            nodes = [self.owner_names.get(t, OWNERS[t]) for t in missing] + [f"/{o}" for o in sorted(self.awaited)]
+            names = ", ".join([f"{n} ({'/' + t})" for n, t in zip(nodes, missing)]
                               + [f"/{o} (/observers/ready)" for o in sorted(self.awaited)])
             msg = f"{names} stopped answering at t = {self.k * self.dt:.2f} s (no reply for {waited:.1f} s)"
             self.get_logger().error(msg)
             self.status_pub.publish(status_msg("sim_clock", "fault", msg, self.k, self.dt_ns,
-                                               {"missing": ",".join(missing)}))
+                                               {"missing": ",".join(missing), "node": ",".join(nodes)}))
+            if self.fault_file:
+                Path(self.fault_file).write_text(json.dumps({"fault": msg, "node": ",".join(nodes)}))
             self.exit_code = EXIT_CODES["fault"]
         elif waited > 0.5 and time.monotonic() - self.last_repeat > 0.5:
             self.last_repeat = time.monotonic()

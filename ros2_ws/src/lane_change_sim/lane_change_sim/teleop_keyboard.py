@@ -14,6 +14,7 @@ terminal makes the vehicle fall back to decelerating gently in its lane.
 from __future__ import annotations
 
 import atexit
+import errno
 import math
 import os
 import select
@@ -22,6 +23,7 @@ import sys
 import termios
 import time
 import tty
+from typing import Any, Callable, TypeVar
 
 from sim_bridge.core.human import HumanInput
 
@@ -30,7 +32,20 @@ from .teleop import TeleopNode
 
 KEYS = {"w": ("x", 1.0), "\x1b[A": ("x", 1.0), "s": ("x", -1.0), "\x1b[B": ("x", -1.0),
         "a": ("y", 1.0), "\x1b[D": ("y", 1.0), "d": ("y", -1.0), "\x1b[C": ("y", -1.0)}
+T = TypeVar("T")
 HELP = "w/Up accelerate  s/Down brake  space coast  a/Left d/Right steer (LCV)  q stop driving"
+
+
+def retry_interrupted(call: Callable[..., T], *args: Any) -> T:
+    """``call(*args)``, again while a signal interrupts it: termios raises termios.error EINTR instead of
+    retrying as os and select do (PEP 475)."""
+    for _ in range(100):
+        try:
+            return call(*args)
+        except termios.error as exc:
+            if exc.args[0] != errno.EINTR:
+                raise
+    return call(*args)
 
 
 def split_keys(data: str) -> list[str]:
@@ -76,10 +91,16 @@ class TeleopKeyboard(TeleopNode):
         if not os.isatty(self.fd):
             raise StartupError(f"{self.get_fully_qualified_name()}: stdin is not a terminal; run teleop_keyboard in "
                                "a terminal (or use teleop_joystick)")
-        self.saved = termios.tcgetattr(self.fd)
+        if os.tcgetpgrp(self.fd) != os.getpgrp():
+            # a background process group (started with &, or under `timeout` without --foreground): the
+            # terminal would stop it (SIGTTIN / SIGTTOU) at its first read or mode change
+            raise StartupError(f"{self.get_fully_qualified_name()}: not in the terminal's foreground process group, "
+                               "so the terminal would stop it at its first key read; run it in the foreground (not "
+                               "with &; under timeout use `timeout --foreground`)")
+        self.saved = retry_interrupted(termios.tcgetattr, self.fd)
         atexit.register(self.restore)
         signal.signal(signal.SIGHUP, self._on_hangup)
-        tty.setcbreak(self.fd)
+        retry_interrupted(tty.setcbreak, self.fd)
         self.out = sys.stdout
         self.quit_asked = False
         self.create_timer(0.02, self.poll_input)
@@ -90,7 +111,7 @@ class TeleopKeyboard(TeleopNode):
         """Put the terminal back (idempotent)."""
         if self.saved is not None:
             try:
-                termios.tcsetattr(self.fd, termios.TCSADRAIN, self.saved)
+                retry_interrupted(termios.tcsetattr, self.fd, termios.TCSADRAIN, self.saved)
                 self.out.write("\x1b[?25h\n")
                 self.out.flush()
             except (termios.error, OSError, ValueError):

@@ -4,21 +4,44 @@ At /clock t_k it publishes its state at t_k (``odom``, nav_msgs/Odometry; ``acce
 acceleration); on the command for step k (``cmd``, geometry_msgs/AccelStamped: a_X, a_Y in the road
 frame) it integrates to t_{k+1}, to publish once the clock gets there.  Initial state: the run's
 initial conditions from the supervisor (``/run/initial_conditions``).
+
+Command watchdog (``cmd_timeout_s`` > 0, set by the launcher in real-time runs): when the command for a
+step has not come ``cmd_timeout_s`` wall seconds after the vehicle published that step (from step 1 on),
+the vehicle drives itself with the core's fallback (brake gently, hold the nearest lane) until commands
+come again, and says so on ``driver_status`` (the supervisor puts it in the summary's driver events).
+So no car drives on a stale command, and a stopped driver does not stall a real-time run.
 """
 from __future__ import annotations
 
 import json
+import time
 
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
 from nav_msgs.msg import Odometry
+from rclpy.clock import Clock as RclClock
+from rclpy.clock import ClockType
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 
+from sim_bridge.core.human import HumanParams, fallback_command
 from sim_bridge.core.scenario import InitialConditions
 from sim_bridge.core.vehicle import make_vehicle
 
-from .common import LATCHED, RELIABLE, ROLES, accel_msg, declare, dt_to_ns, run, step_of, stop_on_run_end, to_odometry
+from .common import (
+    LATCHED,
+    RELIABLE,
+    ROLES,
+    accel_msg,
+    declare,
+    dt_to_ns,
+    run,
+    status_msg,
+    step_of,
+    stop_on_run_end,
+    to_odometry,
+)
 
 
 class VehicleDynamics(Node):
@@ -29,7 +52,13 @@ class VehicleDynamics(Node):
         self.dt = declare(self, "dt", 0.05, "simulation step, s", 0.01, 0.05)
         self.model_kind = declare(self, "vehicle_model", "point_mass", "vehicle model",
                                   choices=("point_mass", "ks", "st"))
+        self.cmd_timeout = declare(self, "cmd_timeout_s", 0.0, "real-time runs: wall time without a command after "
+                                   "which the vehicle brakes gently and holds its lane by itself (0 = never)", 0.0, 60.0)
         self.dt_ns = dt_to_ns(self.dt)
+        self.lane_width = 3.5
+        self.fallback: str = ""  # why the vehicle drives itself ('' = it follows its driver)
+        self.fallback_ax = 0.0
+        self.published_at = 0.0
         self.model = None
         self.k = 0  # the step of the model's current state
         self.clock_k = -1
@@ -41,6 +70,12 @@ class VehicleDynamics(Node):
         self.create_subscription(String, "/run/initial_conditions", self._on_initial, LATCHED)
         self.create_subscription(Clock, "/clock", self._on_clock, RELIABLE)
         self.create_subscription(AccelStamped, "cmd", self._on_cmd, RELIABLE)
+        self.status_pub = self.create_publisher(DiagnosticArray, "driver_status", RELIABLE)
+        self.other_k, self.other_at = -1, 0.0  # the other vehicle's latest state: the driver needs both
+        if self.cmd_timeout > 0:
+            other = "lcv" if self.role == "lkv" else "lkv"
+            self.create_subscription(Odometry, f"/{other}/odom", self._on_other_odom, RELIABLE)
+            self.create_timer(0.02, self._watchdog, clock=RclClock(clock_type=ClockType.STEADY_TIME))
         stop_on_run_end(self)
 
     def _on_initial(self, msg: String) -> None:
@@ -48,7 +83,8 @@ class VehicleDynamics(Node):
             return
         d = json.loads(msg.data)
         ic = InitialConditions(**d["initial"])
-        lkv, lcv = ic.states(d["lane_width"])
+        self.lane_width = float(d["lane_width"])
+        lkv, lcv = ic.states(self.lane_width)
         self.model = make_vehicle(self.model_kind, lkv if self.role == "lkv" else lcv)
         self._maybe_publish()
 
@@ -71,13 +107,53 @@ class VehicleDynamics(Node):
         self.odom_pub.publish(self.last[0])
         self.accel_pub.publish(self.last[1])
         self.published = self.k
+        self.published_at = time.monotonic()
 
     def _on_cmd(self, msg: AccelStamped) -> None:
-        if self.model is None or step_of(msg.header.stamp, self.dt_ns) != self.k or self.published != self.k:
+        if self.model is None:
             return
-        self.model.step(msg.accel.linear.x, msg.accel.linear.y, self.dt)
+        k = step_of(msg.header.stamp, self.dt_ns)
+        if self.fallback and k >= self.k - 1:  # the driver answers (at most a step late): it drives again
+            self._report("driving", f"commands from the {self.role.upper()}'s driver are back")
+            self.fallback = ""
+        if k != self.k or self.published != self.k:
+            return
+        self._step(msg.accel.linear.x, msg.accel.linear.y)
+
+    def _step(self, ax: float, ay: float) -> None:
+        self.model.step(ax, ay, self.dt)
         self.k += 1
         self._maybe_publish()
+
+    def _on_other_odom(self, msg: Odometry) -> None:
+        k = step_of(msg.header.stamp, self.dt_ns)
+        if k > self.other_k:
+            self.other_k, self.other_at = k, time.monotonic()
+
+    def _watchdog(self) -> None:
+        """Drive on the fallback when the step's command is late (after step 0: drivers may still be loading).
+        The wait counts from when the driver could answer: once both vehicles' states of the step are out."""
+        if self.model is None or self.k == 0 or self.published != self.k or self.other_k < self.k:
+            return
+        waited = time.monotonic() - max(self.published_at, self.other_at if self.other_k == self.k else 0.0)
+        if waited < (min(self.cmd_timeout, 0.05) if self.fallback else self.cmd_timeout):
+            return
+        if not self.fallback:
+            drivers = sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+                              for i in self.get_publishers_info_by_topic(f"/{self.role}/cmd")})
+            who = ", ".join(drivers) or f"the {self.role.upper()}'s driver"
+            self.fallback = (f"no command from {who} for {waited:.1f} s (cmd_timeout_s {self.cmd_timeout:g}): "
+                             "braking gently and holding the lane")
+            self.fallback_ax = self.model.state.ax
+            self.get_logger().warning(self.fallback)
+            self._report("fallback", self.fallback)
+        cmd = fallback_command(self.model.state, self.lane_width, self.fallback_ax, self.dt, HumanParams())
+        self.fallback_ax = cmd.ax
+        self._step(cmd.ax, cmd.ay)
+
+    def _report(self, state: str, message: str) -> None:
+        self.status_pub.publish(status_msg(f"{self.get_namespace().rstrip('/')}/vehicle_dynamics", state, message,
+                                           self.k, self.dt_ns))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,16 @@
+"""Fault injection for tests/test_faults.py, put first on PYTHONPATH: with LCS_CRASH_AT_START=NODE or
+NODE:/NAMESPACE, that node raises in its constructor (a crash at start: an uncaught exception, exit 1)."""
+import os
+import sys
+
+_name, _, _ns = os.environ.get("LCS_CRASH_AT_START", "").partition(":")
+if _name and any(a.endswith(f"/{_name}") or a == _name for a in sys.argv[:1]) and (not _ns or f"__ns:={_ns}" in sys.argv):
+    import rclpy.node
+
+    _init = rclpy.node.Node.__init__
+
+    def _crash(self, node_name, *args, **kwargs):
+        _init(self, node_name, *args, **kwargs)
+        raise RuntimeError(f"injected crash at start of {node_name}")
+
+    rclpy.node.Node.__init__ = _crash

@@ -1,0 +1,258 @@
+"""The fault-injection matrix: every node kind x SIGKILL mid-run, SIGSTOP for 10 s mid-run, a crash at
+start.  For each: run_scenario.sh ends within a stated bound, its exit status and summary.json name the
+fault and the node, no process of the run is left, and the bag opens in rosbags up to the fault.
+
+The runs are paced to the wall clock (``--realtime 1``) so that "mid-run" is a moment the test can aim
+at: it waits for /clock to pass 1 s of simulated time, then strikes.  Three runs go at once, each on its
+own ROS domain.  The measured times go to ``test-artifacts/fault_matrix.md`` (the README's table).
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+import rclpy
+from conftest import REPO
+from ros_helpers import SCRIPT, ros_env
+
+INJECT = Path(__file__).parent / "fault_injection"
+ARTIFACTS = REPO / "test-artifacts"
+BOUND_S = 20.0  # from the fault (or from the start, for a crash at start) to the script's exit
+
+#: node kind -> (the run it is part of, its process name in the run's logs, its ROS node name)
+RUNS = {
+    "sdp": ["--lkv", "sdp", "--lcv", "sdp"],
+    "idm_gt": ["--lkv", "idm", "--lcv", "gt"],
+    "rerun": ["--lkv", "sdp", "--lcv", "sdp", "--rerun", "save"],
+    "human": ["--lkv", "sdp", "--lcv", "human", "--input", "joystick", "--no-joy-publisher", "--duration", "14"],
+}
+KINDS = {
+    "sim_clock": ("sdp", "/sim_clock"),
+    "scenario_supervisor": ("sdp", "/scenario_supervisor"),
+    "lkv vehicle_dynamics": ("sdp", "/lkv/vehicle_dynamics"),
+    "lcv vehicle_dynamics": ("sdp", "/lcv/vehicle_dynamics"),
+    "sdp_driver": ("sdp", "/lkv/sdp_driver"),
+    "idm_driver": ("idm_gt", "/lkv/idm_driver"),
+    "gt_driver": ("idm_gt", "/lcv/gt_driver"),
+    "mcap_recorder": ("sdp", "/mcap_recorder"),
+    "rerun_bridge": ("rerun", "/rerun_bridge"),
+    "teleop_joystick": ("human", "/lcv/teleop_joystick"),
+}
+FAULTS = ("SIGKILL", "SIGSTOP 10 s", "crash at start")
+OBSERVERS = ("mcap_recorder", "rerun_bridge")
+
+
+@dataclass
+class Result:
+    kind: str
+    fault: str
+    rc: int = -1
+    stderr: str = ""
+    summary: dict = field(default_factory=dict)
+    seconds: float = 0.0  # fault (or start) -> script exit
+    leftovers: list[str] = field(default_factory=list)
+    bag_messages: int = 0
+    bag_last_odom_s: float = -1.0
+    struck_at_s: float = -1.0  # simulated time when the fault was injected
+    error: str = ""
+
+
+class ClockWatch:
+    """The latest /clock of one ROS domain, seen by a subscriber of the test's own (rclpy context per run)."""
+
+    def __init__(self, domain: int) -> None:
+        from rosgraph_msgs.msg import Clock
+
+        self.t = -1.0
+        self.ctx = rclpy.context.Context()
+        rclpy.init(context=self.ctx, domain_id=domain)
+        self.node = rclpy.create_node("fault_matrix_watch", context=self.ctx)
+        self.node.create_subscription(Clock, "/clock", self._on, 10)
+        self.ex = rclpy.executors.SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+        self.stop = False
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _on(self, m) -> None:
+        self.t = max(self.t, m.clock.sec + m.clock.nanosec * 1e-9)
+
+    def _spin(self) -> None:
+        while not self.stop:
+            self.ex.spin_once(timeout_sec=0.05)
+
+    def close(self) -> None:
+        self.stop = True
+        self.thread.join()
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.ctx)
+
+
+def run_processes(domain: str) -> list[tuple[int, str]]:
+    """The processes started with ROS_DOMAIN_ID=domain (the run's nodes), as (pid, command line)."""
+    found = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            env = (d / "environ").read_bytes().split(b"\0")
+            if f"ROS_DOMAIN_ID={domain}".encode() in env and b"--ros-args" in (d / "cmdline").read_bytes():
+                found.append((int(d.name), (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")))
+        except OSError:
+            continue
+    return found
+
+
+def node_pid(domain: str, ros_name: str) -> int | None:
+    ns, _, exe = ros_name.rpartition("/")
+    for pid, cmd in run_processes(domain):
+        first = cmd.split(" ", 2)[1] if cmd.startswith(("/", ".")) and "python" in cmd.split(" ", 1)[0] else cmd.split(" ", 1)[0]
+        if first.endswith(f"/{exe}") and (not ns or f"__ns:={ns}" in cmd):
+            return pid
+    return None
+
+
+def read_bag(folder: Path) -> tuple[int, float]:
+    """Messages in the bag (rosbags, an independent reader) and the last odometry time, s."""
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([folder]) as reader:
+        n, last = 0, -1.0
+        for conn, t, _raw in reader.messages():
+            n += 1
+            if conn.topic.endswith("/odom"):
+                last = max(last, t * 1e-9)
+        return n, last
+
+
+def run_case(kind: str, fault: str, root: Path) -> Result:
+    run, ros_name = KINDS[kind]
+    res = Result(kind, fault)
+    env = ros_env()
+    domain = env["ROS_DOMAIN_ID"]
+    out = root / f"{kind.replace(' ', '-')}-{fault.split()[0]}"
+    if fault == "crash at start":
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(INJECT), env.get("PYTHONPATH", "")]))
+        exe = ros_name.rpartition("/")[2]
+        ns = ros_name.rpartition("/")[0]
+        env["LCS_CRASH_AT_START"] = f"{exe}:{ns}" if ns else exe
+    args = ["bash", str(SCRIPT), *RUNS[run], "--seed", "7", "--realtime", "1", "--start-delay", "1", "--no-rrd",
+            "--out", str(out)]
+    watch = ClockWatch(int(domain)) if fault != "crash at start" else None
+    t0 = time.monotonic()
+    p = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    timer = None
+    try:
+        if watch is not None:
+            deadline = time.monotonic() + 90
+            while watch.t < 1.0 and time.monotonic() < deadline and p.poll() is None:
+                time.sleep(0.05)
+            pid = node_pid(domain, ros_name)
+            if watch.t < 1.0 or pid is None:
+                res.error = f"the run did not get going (t = {watch.t} s, pid {pid}, exit {p.poll()})"
+                p.kill()
+                return res
+            res.struck_at_s = watch.t
+            t0 = time.monotonic()
+            if fault == "SIGKILL":
+                os.kill(pid, signal.SIGKILL)
+            else:
+                os.kill(pid, signal.SIGSTOP)
+                timer = threading.Timer(10.0, lambda: _signal(pid, signal.SIGCONT))
+                timer.start()
+        _, res.stderr = p.communicate(timeout=120)
+        res.rc = p.returncode
+        res.seconds = time.monotonic() - t0
+    except subprocess.TimeoutExpired:
+        p.kill()
+        res.error = "the script did not end within 120 s"
+        res.stderr = p.communicate()[1]
+    finally:
+        if watch is not None:
+            watch.close()
+        if timer is not None:
+            timer.join()
+    time.sleep(0.5)
+    res.leftovers = [cmd for _, cmd in run_processes(domain)]
+    for pid, _ in run_processes(domain):
+        _signal(pid, signal.SIGCONT)
+        _signal(pid, signal.SIGKILL)
+    if (out / "summary.json").exists():
+        res.summary = json.loads((out / "summary.json").read_text())
+    if list(out.glob("*.mcap")):
+        try:
+            res.bag_messages, res.bag_last_odom_s = read_bag(out)
+        except Exception as exc:  # reported by the test, with the case
+            res.error = f"rosbags cannot read the bag: {exc!r}"
+    return res
+
+
+def _signal(pid: int, sig: int) -> None:
+    try:
+        os.kill(pid, sig)
+    except ProcessLookupError:
+        pass
+
+
+CASES = [(k, f) for k in KINDS for f in FAULTS]
+
+
+@pytest.fixture(scope="module")
+def matrix(request, tmp_path_factory) -> dict[tuple[str, str], Result]:
+    """Every selected case of the matrix, run three at a time."""
+    root = tmp_path_factory.mktemp("faults")
+    selected = [(i.callspec.params["kind"], i.callspec.params["fault"]) for i in request.session.items
+                if getattr(i, "originalname", "") == "test_fault"]
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        futures = {case: pool.submit(run_case, *case, root) for case in selected}
+        results = {case: f.result() for case, f in futures.items()}
+    ARTIFACTS.mkdir(exist_ok=True)
+    lines = ["| node | fault | exit | end_reason | named in summary.json | script ended after, s |", "|---|---|---|---|---|---|"]
+    for (kind, fault), r in results.items():
+        named = r.summary.get("node") or ", ".join(f["node"] for f in r.summary.get("observer_faults", [])) or \
+            ", ".join(sorted({e["reason"].split(" for ")[0].removeprefix("no command from ")
+                              for e in r.summary.get("driver_events", []) if "vehicle_dynamics" not in e["reason"]
+                              and e["state"] == "fallback" and e["reason"].startswith("no command")}))
+        lines.append(f"| {kind} | {fault} | {r.rc} | {r.summary.get('end_reason', '-')} | {named or '-'} | {r.seconds:.1f} |")
+    (ARTIFACTS / "fault_matrix.md").write_text("\n".join(lines) + "\n")
+    return results
+
+
+@pytest.mark.parametrize("kind, fault", CASES)
+def test_fault(matrix, kind, fault):
+    r = matrix[(kind, fault)]
+    ros_name = KINDS[kind][1]
+    where = f"{kind} / {fault}: exit {r.rc}, {r.seconds:.1f} s, summary {r.summary}\n{r.stderr[-2000:]}"
+    assert not r.error, f"{r.error}\n{where}"
+    assert r.seconds < BOUND_S + (12.0 if kind in OBSERVERS or kind == "teleop_joystick" else 0.0), where
+    assert not r.leftovers, f"processes left: {r.leftovers}\n{where}"
+    assert "Traceback" not in r.stderr, where
+    if kind in OBSERVERS and fault != "crash at start":
+        # not a participant: the run goes on and gives its own result; the record says what went missing
+        assert r.rc == 21, where
+        assert r.summary["end_reason"] == "completed", where
+        assert any(f["node"] == ros_name for f in r.summary["observer_faults"]), where
+    elif kind == "teleop_joystick" and fault == "SIGSTOP 10 s":
+        # the person's vehicle drives itself safely (command watchdog) while its teleop is stopped
+        assert r.rc == 11 and r.summary["end_reason"] == "timeout", where
+        events = r.summary["driver_events"]
+        assert any(e["state"] == "fallback" and ros_name in e["reason"] and "vehicle_dynamics" not in e["reason"]
+                   for e in events), events
+        assert any(e["state"] == "driving" and "back" in e["reason"] for e in events), events
+    else:
+        assert r.rc == 20, where
+        assert r.summary["end_reason"] == "fault" and r.summary["node"] == ros_name, where
+        expected = {"SIGKILL": "killed by signal 9", "crash at start": "crashed",
+                    "SIGSTOP 10 s": "stopped answering" if kind != "sim_clock" else "no /clock"}[fault]
+        assert expected in r.summary["fault"], where
+    if fault != "crash at start":  # the bag opens in an independent reader, and holds the run up to the fault
+        assert r.bag_messages > 0, where
+        assert r.bag_last_odom_s >= r.struck_at_s - 1.0, where
