@@ -265,3 +265,54 @@ def test_joystick_deadzone_deadman_and_fallback():
         node.terminate()
         node.wait(timeout=10)
     assert not node_processes()
+
+
+def test_keyboard_refuses_a_background_process_group(tmp_path):
+    """Under `timeout` (a process group of its own, not the terminal's foreground group) teleop_keyboard
+    would be stopped by the terminal at its first read: it refuses at start and says how to run it; with
+    `timeout --foreground` it starts."""
+    if not shutil.which("tmux"):
+        pytest.skip("tmux is not installed (apt-get install tmux)")
+    exe = Path(sys.executable).parent / "teleop_keyboard"
+    env = ros_env()
+    tm = Tmux(env, f"timeout 30 {exe} --ros-args -r __ns:=/lcv 2> {tmp_path}/err; echo $? > {tmp_path}/rc; sleep 60")
+    try:
+        deadline = time.monotonic() + 30
+        while not (tmp_path / "rc").exists() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert (tmp_path / "rc").read_text().strip() == "2"
+        err = (tmp_path / "err").read_text()
+        assert "not in the terminal's foreground process group" in err and "timeout --foreground" in err, err
+        assert "Traceback" not in err
+    finally:
+        tm.close()
+    tm = Tmux(env, f"timeout --foreground 30 {exe} --ros-args -r __ns:=/lcv 2> {tmp_path}/err2; sleep 60")
+    try:
+        deadline = time.monotonic() + 30
+        while "you drive the LCV" not in tm.screen() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert "you drive the LCV" in tm.screen(), (tmp_path / "err2").read_text()
+        tm.keys("q", 0.1)
+    finally:
+        tm.close()
+
+
+def test_an_interrupted_terminal_call_is_retried():
+    import errno
+    import termios
+
+    from lane_change_sim.teleop_keyboard import retry_interrupted
+
+    calls = []
+
+    def flaky(x):
+        calls.append(x)
+        if len(calls) < 3:
+            raise termios.error(errno.EINTR, "Interrupted system call")
+        return x * 2
+    assert retry_interrupted(flaky, 21) == 42 and len(calls) == 3
+
+    def broken(_x):
+        raise termios.error(errno.EBADF, "Bad file descriptor")
+    with pytest.raises(termios.error):
+        retry_interrupted(broken, 1)
