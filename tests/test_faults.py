@@ -256,3 +256,56 @@ def test_fault(matrix, kind, fault):
     if fault != "crash at start":  # the bag opens in an independent reader, and holds the run up to the fault
         assert r.bag_messages > 0, where
         assert r.bag_last_odom_s >= r.struck_at_s - 1.0, where
+
+
+def test_another_run_joining_mid_run_ends_it_instead_of_mixing(tmp_path):
+    """A second LKV (another run's `--only lkv`) started on a domain with a run under way: the run's topics
+    then have two publishers; the clock ends the run with a fault naming the domain, within about 1 s of
+    the second vehicle's discovery, instead of a silently mixed result."""
+    env = ros_env()
+    domain = env["ROS_DOMAIN_ID"]
+    first = subprocess.Popen(["bash", str(SCRIPT), "--seed", "7", "--realtime", "0.5", "--duration", "60", "--no-rrd",
+                              "--out", str(tmp_path / "a")], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True)
+    watch = ClockWatch(int(domain))
+    try:
+        deadline = time.monotonic() + 60
+        while watch.t < 0.5 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert watch.t >= 0.5, first.stderr
+    finally:
+        watch.close()
+    second = subprocess.Popen(["bash", str(SCRIPT), "--only", "lkv", "--seed", "3", "--out", str(tmp_path / "b")],
+                              env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    rc = first.wait(timeout=60)
+    second.terminate()  # its nodes would wait for a clock (first_clock_timeout_s) or end on the clock's silence
+    second.wait(timeout=30)
+    summary = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert rc == 20, first.stderr.read()
+    assert summary["end_reason"] == "fault" and summary["node"] == f"another run on ROS_DOMAIN_ID={domain}", summary
+    assert "publishers on /lkv/" in summary["fault"], summary
+    assert not run_processes(domain)
+
+
+def test_two_runs_started_together_on_one_domain_never_mix(tmp_path):
+    """Two run_scenario.sh started at the same moment on one ROS_DOMAIN_ID (seeds 7 and 3; before: both
+    'completed' with the same final state, matching neither): each clock sees the other's /clock during the
+    start hold and stops with exit 2 naming the domain, or a run refused at start leaves the other alone."""
+    from sim_bridge.core.scenario import ScenarioConfig
+    from sim_bridge.evaluation.batch import run_one
+
+    env = ros_env()
+    runs = {seed: subprocess.Popen(["bash", str(SCRIPT), "--seed", str(seed), "--no-rrd", "--out", str(tmp_path / str(seed))],
+                                   env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for seed in (7, 3)}
+    rcs = {seed: p.wait(timeout=120) for seed, p in runs.items()}
+    assert 2 in rcs.values(), rcs
+    for seed, rc in rcs.items():
+        err = runs[seed].stderr.read()
+        if rc == 2:
+            assert f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}" in err and "another run" in err, err
+        else:  # it ran alone: exactly the core's run of its seed
+            summary = json.loads((tmp_path / str(seed) / "summary.json").read_text())
+            direct = run_one("sdp", "sdp", seed, ScenarioConfig())
+            assert summary["steps"] == direct["steps"] and summary["final"]["lcv"]["x"] == pytest.approx(
+                direct["final"]["lcv"]["x"], abs=1e-9), (seed, rc, err)
+    assert not run_processes(env["ROS_DOMAIN_ID"])

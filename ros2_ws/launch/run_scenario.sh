@@ -171,15 +171,15 @@ exit_text() {  # exit status -> what it means
   elif [ "$1" = 1 ]; then echo "exit 1: crashed"
   else echo "exit $1"; fi
 }
-fault_summary() {  # node fault-text: summary.json for a run that ended by a fault the supervisor could not judge
+fault_summary() {  # node what-happened: summary.json for a run that ended by a fault the supervisor could not judge
   SCRIPT_FAULT=1
-  echo "run_scenario.sh: $1 $2" >&2
+  echo "run_scenario.sh: $2" >&2
   python3 - "$OUT/summary.json" "$1" "$2" "$SEED" <<'PY'
 import json, sys
 path, node, fault, seed = sys.argv[1:]
 try:  # the first judge of the run writes it
     with open(path, "x") as f:
-        json.dump({"end_reason": "fault", "fault": f"{node} {fault}", "node": node, "seed": int(seed)}, f, indent=2)
+        json.dump({"end_reason": "fault", "fault": fault, "node": node, "seed": int(seed)}, f, indent=2)
 except FileExistsError:
     pass
 PY
@@ -223,7 +223,7 @@ if want core; then  # the clock first: it makes sure no other run uses this ROS 
         echo "run_scenario.sh: sim_clock could not start:" >&2
         grep -hiE "error|exception" "$OUT/logs/sim_clock.log" | tail -n 3 >&2
       else
-        fault_summary /sim_clock "stopped before the run started ($(exit_text $rc)) $(last_error sim_clock)"
+        fault_summary /sim_clock "/sim_clock stopped before the run started ($(exit_text $rc)) $(last_error sim_clock)"
         rc=20
       fi
       stop_all; exit $rc
@@ -283,7 +283,7 @@ while [ -z "$status" ]; do
     fi
     if [ "$name" = mcap_recorder ] || [ "$name" = rerun_bridge ]; then
       if [ $rc != 0 ] && [ ! -e "$OUT/logs/.moving" ]; then  # the run was asked with it: it cannot start as asked
-        fault_summary "$(ros_name "$name")" "stopped before the run started ($(exit_text $rc)) $(last_error "$name")"
+        fault_summary "$(ros_name "$name")" "$(ros_name "$name") stopped before the run started ($(exit_text $rc)) $(last_error "$name")"
         status=20; break
       fi
       if [ $rc != 0 ]; then  # the run goes on without it (20: it saw the clock stop, and closed its output)
@@ -297,7 +297,7 @@ while [ -z "$status" ]; do
       if [ -f "$OUT/summary.json" ] && [[ " 0 10 11 12 20 " == *" $rc "* ]]; then
         status=$rc
       else  # killed, or stopped before it judged the run: a fault of that node, never a success
-        fault_summary /scenario_supervisor "stopped before the run ended ($(exit_text $rc)) $(last_error scenario_supervisor)"
+        fault_summary /scenario_supervisor "/scenario_supervisor stopped before the run ended ($(exit_text $rc)) $(last_error scenario_supervisor)"
         status=20
       fi
       break
@@ -308,17 +308,17 @@ while [ -z "$status" ]; do
       if [ $rc = 20 ]; then  # the clock named who stopped answering; the supervisor reports it, unless it is the one
         [ -f "$OUT/summary.json" ] || fault_summary "$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['node'])" \
           "$OUT/logs/clock_fault.json")" "$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['fault'])" \
-          "$OUT/logs/clock_fault.json" | sed 's/^[^ ]* //')"
+          "$OUT/logs/clock_fault.json")"
         status=20; break
       fi
       if [ -n "$sup" ] && kill -0 "$sup" 2>/dev/null; then  # the run is not over: nothing drives it any more
-        fault_summary /sim_clock "stopped before the run ended ($(exit_text $rc)) $(last_error sim_clock)"
+        fault_summary /sim_clock "/sim_clock stopped before the run ended ($(exit_text $rc)) $(last_error sim_clock)"
         status=20; break
       fi
       continue
     fi
     if [ $rc != 0 ] && [ $rc != 20 ] && want core; then  # killed or crashed mid-run (0, 20: it saw the run end)
-      fault_summary "$(ros_name "$name")" "stopped before the run ended ($(exit_text $rc)) $(last_error "$name")"
+      fault_summary "$(ros_name "$name")" "$(ros_name "$name") stopped before the run ended ($(exit_text $rc)) $(last_error "$name")"
       status=20; break
     fi
   done

@@ -149,7 +149,9 @@ def watch_clock(node: Node, on_stop: Callable[[str], None]) -> None:
 
     timeout = declare(node, "clock_timeout_s", 5.0, "wall time without /clock after which the clock counts as "
                       "stopped and this node ends", 1.0, 600.0)
-    state = {"last": None, "done": False, "checked": time.monotonic()}
+    first = declare(node, "first_clock_timeout_s", 120.0, "wall time to wait for the first /clock (the core may "
+                    "start later on another host)", 1.0, 86400.0)
+    state = {"last": None, "done": False, "checked": time.monotonic(), "created": time.monotonic()}
 
     def on_clock(_msg: Clock) -> None:
         state["last"] = time.monotonic()
@@ -159,6 +161,11 @@ def watch_clock(node: Node, on_stop: Callable[[str], None]) -> None:
         if now - state["checked"] > 1.0 and state["last"] is not None:  # this node itself was stopped or starved:
             state["last"] = max(state["last"], now)  # its backlog comes first, then the clock gets a full timeout
         state["checked"] = now
+        if not state["done"] and state["last"] is None and now - state["created"] > first:
+            state["done"] = True
+            domain = os.environ.get("ROS_DOMAIN_ID", "0")
+            on_stop(f"no /clock within {first:g} s (first_clock_timeout_s): is the run's core (sim_clock) running on "
+                    f"ROS_DOMAIN_ID={domain}?")
         if state["done"] or state["last"] is None:
             return
         silent = now - state["last"]

@@ -74,7 +74,7 @@ class SimClock(Node):
         self.started = self.waiting_since = self.last_repeat = time.monotonic()
         self.created = self.started
         self.all_answered = False
-        self.last_tick = self.last_check = time.monotonic()
+        self.last_tick = self.last_check = self.last_graph_check = time.monotonic()
         ready_file = declare(self, "ready_file", "", "a file created once the clock has made sure that no other run "
                                                     "uses this ROS domain ('' = none)")
         refuse_a_second_run(self, "/clock", "sim_clock")
@@ -174,6 +174,11 @@ class SimClock(Node):
                                     "ROS_DOMAIN_ID")
             self.exit_code = EXIT_CODES["error"]
             return
+        if self.k > 0 and now - self.last_graph_check > 1.0:
+            self.last_graph_check = now
+            self._check_single_publishers()
+            if self.exit_code is not None:
+                return
         if waited > limit:
             missing = [t for t, s in self.seen.items() if s < self.k]
             # every answer of a step needs both vehicles' states: a vehicle that did not move holds up the
@@ -182,16 +187,33 @@ class SimClock(Node):
             nodes = [self.owner_names.get(t, OWNERS[t]) for t in missing] + [f"/{o}" for o in sorted(self.awaited)]
             names = ", ".join([f"{n} ({'/' + t})" for n, t in zip(nodes, missing)]
                               + [f"/{o} (/observers/ready)" for o in sorted(self.awaited)])
-            msg = f"{names} stopped answering at t = {self.k * self.dt:.2f} s (no reply for {waited:.1f} s)"
-            self.get_logger().error(msg)
-            self.status_pub.publish(status_msg("sim_clock", "fault", msg, self.k, self.dt_ns,
-                                               {"missing": ",".join(missing), "node": ",".join(nodes)}))
-            if self.fault_file:
-                Path(self.fault_file).write_text(json.dumps({"fault": msg, "node": ",".join(nodes)}))
-            self.exit_code = EXIT_CODES["fault"]
+            self._fault(f"{names} stopped answering at t = {self.k * self.dt:.2f} s (no reply for {waited:.1f} s)",
+                        nodes, {"missing": ",".join(missing)})
         elif waited > 0.5 and time.monotonic() - self.last_repeat > 0.5:
             self.last_repeat = time.monotonic()
             self._publish()  # repeat the step while waiting (late joiners, lost best-effort subscribers)
+
+    def _check_single_publishers(self) -> None:
+        """Mid-run, each of the run's topics has one publisher: a second one is another run's node on this
+        domain (the standard messages carry no run id to tell them apart), so the run ends rather than mix."""
+        for t in ["clock"] + self.topics:
+            infos = self.get_publishers_info_by_topic("/" + t)
+            if len(infos) > 1:
+                names = sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in infos})
+                domain = os.environ.get("ROS_DOMAIN_ID", "0")
+                self._fault(f"{len(infos)} publishers on /{t} ({', '.join(names)}) at t = {self.k * self.dt:.2f} s: "
+                            f"another run's nodes joined ROS_DOMAIN_ID={domain}, and their messages would mix with "
+                            "this run's; give each run its own ROS_DOMAIN_ID", [f"another run on ROS_DOMAIN_ID={domain}"],
+                            {"topic": "/" + t})
+                return
+
+    def _fault(self, msg: str, nodes: list[str], values: dict[str, str]) -> None:
+        self.get_logger().error(msg)
+        self.status_pub.publish(status_msg("sim_clock", "fault", msg, self.k, self.dt_ns,
+                                           {**values, "node": ",".join(nodes)}))
+        if self.fault_file:
+            Path(self.fault_file).write_text(json.dumps({"fault": msg, "node": ",".join(nodes)}))
+        self.exit_code = EXIT_CODES["fault"]
 
 
 def main(argv: list[str] | None = None) -> int:
