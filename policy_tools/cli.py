@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from . import __version__
+from .checks import check_out_file
 from .data.interactions import ExtractSettings
 from .data.tracks import DataError
 from .grid import Axis
@@ -15,7 +16,7 @@ from .mdp import ConfigError, MDPConfig
 from .execution import SCHEDULER_HELP, SchedulerError
 from .npzfile import ModelFileError
 from .zoo import ZooError
-from .tpm import DEFAULT_COND_AXES, DEFAULT_OUT_AX, DEFAULT_OUT_AY, TPM, Smoothing
+from .tpm import DEFAULT_COND_AXES, DEFAULT_OUT_AX, DEFAULT_OUT_AY, TPM, Smoothing, check_size
 
 
 def _axis_arg(name: str):
@@ -28,16 +29,36 @@ def _axis_arg(name: str):
     return parse
 
 
+def _positive(text: str) -> float:
+    """A float > 0 (argparse type)."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return v
+
+
+def _tpm_axes(a: argparse.Namespace) -> tuple[tuple[Axis, Axis, Axis], Axis, Axis]:
+    """The TPM axes of the options (the a_Y outcomes only for the lkv role), checked against the memory budget."""
+    out_ay = a.ay if a.role == "lkv" else Axis("ay", 0.0, 0.0, 1)
+    axes = ((a.x_rel, a.y_rel, a.vx_rel), a.ax, out_ay)
+    check_size(*axes)
+    return axes
+
+
 def _cmd_build_tpm(a: argparse.Namespace) -> int:
     from .defaults import build_tpm_from
 
     if not (a.ngsim or a.commonroad or a.bag):
         raise SystemExit("build-tpm: give at least one source (--ngsim FILE, --commonroad FILE_OR_DIR or --bag DIR)")
+    check_out_file(a.out)
+    cond, out_ax, out_ay = _tpm_axes(a)
     settings = ExtractSettings(smooth_window_s=a.smooth_window)
     sm = None if a.cv_folds else Smoothing(kappa=a.kappa, kappa_nb=a.kappa_nb, sigma_bins=a.sigma_bins,
                                            uniform_prior=a.uniform_prior)
-    out_ay = a.ay if a.role == "lkv" else None
-    tpm = build_tpm_from(a.role, a.ngsim, a.commonroad, a.step, settings, sm, (a.x_rel, a.y_rel, a.vx_rel), a.ax, out_ay,
+    tpm = build_tpm_from(a.role, a.ngsim, a.commonroad, a.step, settings, sm, cond, out_ax, out_ay,
                          bags=a.bag, cv_folds=a.cv_folds)
     tpm.save(a.out)
     p = tpm.provenance
@@ -68,16 +89,21 @@ def _cmd_validate_tpm(a: argparse.Namespace) -> int:
     import json
 
     from .data.interactions import tpm_samples
+    from .defaults import no_samples_message
     from .sources import collect
     from .validation import TpmAxes, cross_validate, plot_calibration
 
+    for option, path in (("--json", a.json), ("--plot", a.plot)):
+        if path:
+            check_out_file(path, option)
+    cond, out_ax, out_ay = _tpm_axes(a)
     ngsim, commonroad, exclude, root = _sources(a)
     col = collect(ngsim, commonroad, ExtractSettings(), root, (), frozenset(exclude))
     per = [tpm_samples([it], a.role, a.step) for it in col.interactions]
-    out_ay = a.ay if a.role == "lkv" else Axis("ay", 0.0, 0.0, 1)
+    if not any(len(s) for s in per):
+        raise DataError(no_samples_message(col, a.step))
     try:
-        v = cross_validate(per, col.groups, TpmAxes(a.role, (a.x_rel, a.y_rel, a.vx_rel), a.ax, out_ay), a.folds,
-                           calibration=bool(a.plot))
+        v = cross_validate(per, col.groups, TpmAxes(a.role, cond, out_ax, out_ay), a.folds, calibration=bool(a.plot))
     except ValueError as exc:
         raise DataError(f"validate-tpm: {exc}") from None
     print(f"{a.role.upper()} TPM: {v.n_interactions} unique interactions ({len(set(col.groups))} groups of files), "
@@ -96,16 +122,15 @@ def _cmd_validate_tpm(a: argparse.Namespace) -> int:
 
 def _cmd_solve(a: argparse.Namespace) -> int:
     from .defaults import solve_to_policy
-    from .solver import check_compatible
+    from .solver import check_compatible, check_memory
 
+    check_out_file(a.out)
     cfg = MDPConfig.load(a.config)
     if a.max_iter:
         cfg.solver["max_iter"] = a.max_iter
     tpm = TPM.load(a.tpm)
-    try:
-        check_compatible(cfg, tpm)
-    except ValueError as exc:
-        raise SystemExit(f"solve: {a.tpm}: {exc}") from None
+    check_compatible(cfg, tpm, a.config, a.tpm)
+    check_memory(cfg, tpm, a.config)
     pol = solve_to_policy(cfg, tpm, a.tpm, progress=not a.quiet)
     pol.save(a.out)
     rep = pol.meta["solver"]
@@ -129,6 +154,8 @@ def _cmd_inspect(a: argparse.Namespace) -> int:
     bad = [v for v in a.at if not math.isfinite(v)]
     if bad:
         raise SystemExit(f"policy-tools inspect: --at {' '.join(map(str, a.at))}: every coordinate must be finite")
+    if a.plot:
+        check_out_file(a.plot, "--plot")
     kind = ins.file_kind(a.file)
     if kind == "tpm":
         t = TPM.load(a.file)
@@ -179,8 +206,9 @@ def _floats(text: str, option: str) -> list[float]:
 
 
 def _cmd_sweep(a: argparse.Namespace) -> int:
+    from .checks import check_out_folder
     from .execution import check_scheduler
-    from .zoo import sweep
+    from .zoo import is_zoo_folder, sweep
 
     roles = [r.strip() for r in a.role.split(",")]
     bad = [r for r in roles if r not in ("lkv", "lcv")]
@@ -193,6 +221,7 @@ def _cmd_sweep(a: argparse.Namespace) -> int:
         if weights[k.strip()] is None:
             raise SystemExit(f"policy-tools sweep: --weights {item!r}: expected name=value")
     check_scheduler(a.scheduler)
+    check_out_folder(a.out, resumable=is_zoo_folder)
     chars = {"lkv": _floats(a.alpha_agg, "--alpha-agg") if a.alpha_agg else [],
              "lcv": _floats(a.beta_agg, "--beta-agg") if a.beta_agg else []}
     entries = sweep(roles, chars, weights, a.out, a.scheduler, a.workers or None, progress=not a.quiet,
@@ -235,7 +264,8 @@ def parser() -> argparse.ArgumentParser:
                            help="bags recorded by this simulator's mcap_recorder (e.g. human-driven runs)")
 
     def tpm_axes(q: argparse.ArgumentParser) -> None:
-        q.add_argument("--step", type=float, default=0.5, help="time step of the MDP the TPM is for, s (default 0.5)")
+        q.add_argument("--step", type=_positive, default=0.5,
+                       help="time step of the MDP the TPM is for, s (default 0.5)")
         q.add_argument("--x-rel", type=_axis_arg("x_rel"), default=DEFAULT_COND_AXES[0], metavar="LO,HI,N",
                        help="X_rel bin centres, m (default -30,50,17; a negative LO needs --x-rel=LO,HI,N)")
         q.add_argument("--y-rel", type=_axis_arg("y_rel"), default=DEFAULT_COND_AXES[1], metavar="LO,HI,N",
@@ -313,7 +343,8 @@ def parser() -> argparse.ArgumentParser:
     w.add_argument("--alpha-agg", default="", help="LKV character weights, e.g. --alpha-agg=-0.02,-0.01,0,0.01,0.02")
     w.add_argument("--beta-agg", default="", help="LCV character weights, e.g. --beta-agg=-0.02,-0.01,0,0.01,0.02")
     w.add_argument("--weights", default="", help="other weights for every policy, e.g. alpha_comf=0.1,beta_comf_x=0.1")
-    w.add_argument("--out", type=Path, required=True, help="the zoo folder")
+    w.add_argument("--out", type=Path, required=True,
+                   help="the zoo folder: new, empty, or a zoo of an earlier sweep (resumed)")
     w.add_argument("--lkv-config", type=Path, help="the LKV's base MDP configuration (default: the shipped lkv.yaml)")
     w.add_argument("--lcv-config", type=Path, help="the LCV's base MDP configuration (default: the shipped lcv.yaml)")
     w.add_argument("--scheduler", default=None, help=SCHEDULER_HELP)

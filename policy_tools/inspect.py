@@ -13,11 +13,13 @@ from .tpm import TPM
 
 def file_kind(path: str | Path) -> str:
     """'tpm' or 'policy', from the file's own metadata."""
+    if not Path(path).is_file():
+        raise npzfile.ModelFileError(f"{path}: no such file")
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with npzfile.open_npz(path, "TPM or policy") as z:
             kind = json.loads(str(z["meta"])).get("format")
-    except FileNotFoundError:
-        raise npzfile.ModelFileError(f"{path}: no such file") from None
+    except npzfile.ModelFileError:
+        raise
     except Exception as exc:
         raise npzfile.ModelFileError(f"{path}: not a TPM or policy file ({type(exc).__name__}: {exc})") from None
     if kind == "lane-change-tpm":

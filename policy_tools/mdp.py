@@ -15,6 +15,7 @@ when TPM samples are made, so the MDP only sees the LCV approaching from +Y.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -56,7 +57,7 @@ class MDPConfig:
 
     @property
     def n_states(self) -> int:
-        return int(np.prod(self.shape))
+        return math.prod(self.shape)
 
     @property
     def action_values(self) -> np.ndarray:

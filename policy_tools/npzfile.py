@@ -3,17 +3,21 @@
 A file is a numpy ``.npz`` archive: named arrays plus one ``meta`` entry holding a JSON document with
 the file kind (``format``) and its ``version``.  Loading never unpickles (``allow_pickle=False``), and
 every way a file can be wrong (missing, not a zip, truncated, another kind or version, a missing or
-malformed array) raises :class:`ModelFileError` naming the file and the field.
+malformed array, an array header claiming more than the file holds or the memory budget allows) raises
+:class:`ModelFileError` naming the file and the field.
 """
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from .checks import BudgetError, require_memory
 
 
 class ModelFileError(ValueError):
@@ -39,13 +43,47 @@ def save(path: str | Path, kind: str, version: int, meta: dict[str, Any], arrays
     tmp.replace(path)
 
 
+def check_sizes(path: str | Path, kind: str = "model") -> None:
+    """Read each array's ``.npy`` header (not its data) and refuse, before anything is allocated, a header
+    that claims more bytes than its archive member holds, or arrays over the memory budget."""
+    total = 0
+    try:
+        with zipfile.ZipFile(path) as zf:
+            for info in zf.infolist():
+                with zf.open(info) as f:
+                    fmt = np.lib.format
+                    read = fmt.read_array_header_1_0 if fmt.read_magic(f) == (1, 0) else fmt.read_array_header_2_0
+                    shape, _, dtype = read(f)
+                    need = math.prod(shape) * dtype.itemsize
+                    if f.tell() + need > info.file_size:
+                        name = info.filename.removesuffix(".npy")
+                        raise ModelFileError(f"{path}: array '{name}' claims shape {shape} of {dtype} "
+                                             f"({need:,} bytes) but the file holds {info.file_size - f.tell():,} "
+                                             f"bytes of it: corrupt {kind} file")
+                    total += need
+    except ModelFileError:
+        raise
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as exc:
+        raise ModelFileError(f"{path}: corrupt or truncated {kind} file ({type(exc).__name__}: {exc})") from None
+    try:
+        require_memory(total, f"{path}: its arrays")
+    except BudgetError as exc:
+        raise ModelFileError(str(exc)) from None
+
+
+def open_npz(path: str | Path, kind: str = "model") -> "np.lib.npyio.NpzFile":
+    """``np.load`` of an archive whose sizes :func:`check_sizes` accepted (no pickles)."""
+    check_sizes(path, kind)
+    return np.load(path, allow_pickle=False)
+
+
 def load(path: str | Path, kind: str, version: int, required: dict[str, str]) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """Read a file written by :func:`save`; ``required`` maps array names to their dtype kind ('f', 'i', 'u')."""
     path = Path(path)
     if not path.is_file():
         raise ModelFileError(f"{path}: no such {kind} file")
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with open_npz(path, kind) as z:
             names = set(z.files)
             if "meta" not in names:
                 raise ModelFileError(f"{path}: not a {kind} file (no 'meta' entry)")

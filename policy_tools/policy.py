@@ -170,6 +170,15 @@ class Policy:
         return cls(cfg, a.astype(np.int32), arr["value"], meta, lookup)
 
 
-def load_policy(path: str | Path, lookup: str = "nearest") -> Policy:
-    """Load a policy file written by ``policy-tools solve``."""
-    return Policy.load(path, lookup)
+def load_policy(path: str | Path, lookup: str = "nearest", allow_unconverged: bool = False) -> Policy:
+    """Load a policy file written by ``policy-tools solve`` to drive with it: a policy whose solve report
+    says it did not converge is refused (:class:`~policy_tools.npzfile.ModelFileError`) unless
+    ``allow_unconverged`` (``Policy.load`` reads any policy, for inspection)."""
+    p = Policy.load(path, lookup)
+    report = p.meta.get("solver") or {}
+    if report.get("converged") is False and not allow_unconverged:
+        raise npzfile.ModelFileError(
+            f"{path}: field 'solver.converged' is false (policy iteration stopped after "
+            f"{len(report.get('iterations', []))} iterations): not a policy to drive with; solve it again with a "
+            f"larger --max-iter (or load it with allow_unconverged=True)")
+    return p

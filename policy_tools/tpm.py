@@ -21,6 +21,7 @@ Between bin centres the model is interpolated multilinearly (a convex combinatio
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 from . import npzfile
+from .checks import require_memory
 from .grid import Axis, linear_weights, nearest_index
 
 FORMAT = "lane-change-tpm"
@@ -189,8 +191,22 @@ def outcome_weights(samples: Samples, role: str, out_ax: Axis, out_ay: Axis) -> 
     return out
 
 
+#: float64 arrays of a TPM's full shape that a build holds at once (counts, the smoothing's blur, q_nb, p
+#: and their temporaries)
+BUILD_ARRAYS = 8
+
+
+def check_size(cond_axes: tuple[Axis, Axis, Axis], out_ax: Axis, out_ay: Axis) -> None:
+    """Refuse a TPM whose build would exceed the memory budget (:mod:`policy_tools.checks`)."""
+    shape = tuple(a.n for a in cond_axes) + (out_ax.n, out_ay.n)
+    bins = " x ".join(f"{a.name} {a.n}" for a in cond_axes)
+    require_memory(8 * BUILD_ARRAYS * math.prod(shape),
+                   f"a TPM of {bins} bins and {out_ax.n} x {out_ay.n} outcomes")
+
+
 def count(samples: Samples, role: str, cond_axes: tuple[Axis, Axis, Axis], out_ax: Axis, out_ay: Axis) -> np.ndarray:
     """Soft sample counts per (conditioning bin, outcome): shape (nx, ny, nv, n_ax, n_ay)."""
+    check_size(cond_axes, out_ax, out_ay)
     bins = [nearest_index(a, v) for a, v in zip(cond_axes, (samples.x_rel, samples.y_rel, samples.vx_rel))]
     counts = np.zeros(tuple(a.n for a in cond_axes) + (out_ax.n, out_ay.n))
     for ia, ib, wt in outcome_weights(samples, role, out_ax, out_ay):

@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,6 +27,8 @@ from .policy import Policy
 from .tpm import TPM
 
 INDEX = "index.json"
+#: what a zoo folder holds: its index and policy files named <name>-<key>.npz (and their temporary files)
+_ZOO_FILE = re.compile(r"index\.json(\.tmp)?|[\w.-]+-[0-9a-f]{16}\.npz(\.tmp)?")
 CHARACTER = {"lkv": "alpha_agg", "lcv": "beta_agg"}
 
 
@@ -115,17 +118,26 @@ def sweep(roles: list[str], characters: dict[str, list[float]], weights: dict[st
     characters needs one solve per value, not per cell), with ``weights`` changed; returns the index.
     ``configs`` replaces a role's default MDP configuration file."""
     from .defaults import config_path, tpm_path
+    from .solver import check_compatible, check_memory
 
     jobs = []
     for role in roles:
-        base = MDPConfig.load((configs or {}).get(role) or config_path(role))
+        cfg_file = (configs or {}).get(role) or config_path(role)
+        base = MDPConfig.load(cfg_file)
         own = {k: v for k, v in weights.items() if k in base.weights}
         tpm = TPM.load(tpm_path(role))
+        check_compatible(base, tpm, str(cfg_file), str(tpm_path(role)))
+        check_memory(base, tpm, str(cfg_file))
         for w in characters.get(role) or [base.weights[CHARACTER[role]]]:
             cfg = base.with_weights(**own, **{CHARACTER[role]: w})
             jobs.append(Job(MDPConfig.from_dict({**cfg.to_dict(), "name": role}), tpm, tpm_path(role)))
     solve_many(jobs, folder, scheduler, workers, progress)
     return write_index(folder)
+
+
+def is_zoo_folder(folder: Path) -> bool:
+    """True when every file in ``folder`` is a zoo's own (a sweep resumes there)."""
+    return all(_ZOO_FILE.fullmatch(p.name) and p.is_file() for p in folder.iterdir())
 
 
 def is_selector(spec: str) -> bool:

@@ -1,7 +1,10 @@
 """Bad input gets a one-line message naming the option (or file) and its value, and a non-zero exit,
-never a traceback (a catalogue; each case asserts the exit status and the message)."""
+never a traceback (a catalogue; each case asserts the exit status and the message): options, output
+folders, a TPM of another step, unconverged policies, the same file twice, sizes over the memory budget,
+and broken MCAP files; nothing is written or changed before the input is checked."""
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -47,3 +50,325 @@ def test_policy_tools_errors(tmp_path, data_dir, args, message):
     args = [a.format(tmp=tmp_path, model=tpm_path("lkv")) for a in args]
     r = subprocess.run([str(TOOLS), *args], capture_output=True, text=True, timeout=120)
     assert r.returncode != 0 and message in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+# ---- policy-tools: options, output folders, sizes (nothing is written before the input is checked) ----
+
+def _tools(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([str(TOOLS), *args], capture_output=True, text=True, timeout=300,
+                          env={**os.environ, **(env or {})})
+
+
+def _tree(root: Path) -> dict[str, bytes]:
+    """Every path under ``root`` with its bytes (folders as b'/'): to see that nothing was written or changed."""
+    return {str(p.relative_to(root)): b"/" if p.is_dir() else p.read_bytes() for p in sorted(root.rglob("*"))}
+
+
+def _expect(r: subprocess.CompletedProcess, status: int, *messages: str) -> None:
+    assert r.returncode == status, (r.returncode, r.stderr)
+    for m in messages:
+        assert m in r.stderr, (m, r.stderr)
+    assert "Traceback" not in r.stderr, r.stderr
+
+
+CFG = REPO / "policy_tools/models/lkv.yaml"
+TPM_FILE = REPO / "policy_tools/models/lkv_tpm.npz"
+
+
+@pytest.mark.parametrize("args, messages", [
+    # 1. --runs: not an integer, and an integer whose results could not be held
+    (["evaluate", "--runs", "1e20", "--out", "{tmp}/e"], ["argument --runs: invalid int value: '1e20'"]),
+    (["evaluate", "--runs", "x", "--out", "{tmp}/e"], ["argument --runs: invalid int value: 'x'"]),
+    (["evaluate", "--runs", str(10**20), "--pairs", "idm/gt", "--out", "{tmp}/e"],
+     [f"--runs {10**20}: 200,000,000,000,000,000,000 runs (1 pairs x 2 conditions)", "over the memory budget of"]),
+    # 5. --out: a non-empty folder (only a sweep resumes in its own zoo), a file, a path under a file
+    (["evaluate", "--runs", "1", "--pairs", "idm/gt", "--out", "{tmp}/full"],
+     ["--out {tmp}/full: folder is not empty (holds notes.txt); give a new or empty folder"]),
+    (["evaluate", "--runs", "1", "--pairs", "idm/gt", "--out", "{tmp}/afile"],
+     ["--out {tmp}/afile: is a file, not a folder"]),
+    (["evaluate", "--runs", "1", "--pairs", "idm/gt", "--out", "{tmp}/afile/e"],
+     ["--out {tmp}/afile/e: {tmp}/afile is a file, not a folder"]),
+    (["sweep", "--alpha-agg=0", "--role", "lkv", "--out", "{tmp}/full"], ["--out {tmp}/full: folder is not empty"]),
+    (["replay", "--role", "lkv", "--out", "{tmp}/full"], ["--out {tmp}/full: folder is not empty"]),
+    (["calibrate", "--role", "lkv", "--out", "{tmp}/afile"], ["--out {tmp}/afile: is a file, not a folder"]),
+    (["solve", "--config", str(CFG), "--tpm", str(TPM_FILE), "--out", "{tmp}/afile/p.npz"],
+     ["--out {tmp}/afile/p.npz: {tmp}/afile is a file, not a folder"]),
+    (["build-tpm", "--role", "lkv", "--ngsim", "{tmp}/none.csv", "--out", "{tmp}/full"],
+     ["--out {tmp}/full: is a folder"]),
+    (["inspect", str(TPM_FILE), "--plot", "{tmp}/afile/x.png"], ["--plot {tmp}/afile/x.png: {tmp}/afile is a file"]),
+    # 7. a TPM axis of a million bins, refused before any data is read
+    (["build-tpm", "--role", "lkv", "--ngsim", "{tmp}/none.csv", "--x-rel=-30,50,1000000", "--out", "{tmp}/t.npz"],
+     ["a TPM of x_rel 1000000 x y_rel 6 x vx_rel 11 bins and 9 x 5 outcomes would need about 177 GiB, over the "
+      "memory budget"]),
+    # 8. steps that are not multiples of the step, or not steps
+    (["evaluate", "--decision-dt", "0.07", "--runs", "1", "--out", "{tmp}/e"],
+     ["--decision-dt (0.07) must be a multiple of --dt (0.05)"]),
+    (["evaluate", "--dt", "0.2", "--runs", "1", "--out", "{tmp}/e"], ["--dt must be in [0.01, 0.05] s, got 0.2"]),
+    (["build-tpm", "--role", "lkv", "--ngsim", "{tmp}/none.csv", "--step", "0", "--out", "{tmp}/t.npz"],
+     ["argument --step: expected a number > 0, got '0'"]),
+])
+def test_policy_tools_refuses_before_writing(tmp_path, args, messages):
+    (tmp_path / "afile").write_text("not a folder")
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "notes.txt").write_text("someone's notes")
+    before = _tree(tmp_path)
+    r = _tools(*(a.format(tmp=tmp_path) for a in args))
+    _expect(r, 2, *(m.format(tmp=tmp_path) for m in messages))
+    assert _tree(tmp_path) == before  # nothing written or changed
+
+
+def test_a_sweep_resumes_in_its_own_zoo_only(tmp_path):
+    """5. A sweep's --out may be its own zoo (it resumes there, solving nothing again), not another folder."""
+    zoo = tmp_path / "zoo"
+    args = ["sweep", "--role", "lkv", "--alpha-agg=0", "--lkv-config", str(_small_cfg(tmp_path)), "--out", str(zoo),
+            "--quiet"]
+    first = _tools(*args)
+    assert first.returncode == 0 and "1 policies" in first.stdout, first.stderr
+    files = _tree(zoo)
+    again = _tools(*args)
+    assert again.returncode == 0 and "1 policies" in again.stdout, again.stderr
+    assert _tree(zoo).keys() == files.keys()
+    (zoo / "results.csv").write_text("")
+    _expect(_tools(*args), 2, f"--out {zoo}: folder is not empty (holds index.json, lkv-")
+
+
+def _small_cfg(tmp_path: Path, role: str = "lkv", **changes) -> Path:
+    import yaml
+    from conftest import small_config
+
+    cfg = small_config(role)
+    cfg["grid"].update(x_rel=[-20.0, 20.0, 6], v_int=[-4.0, 4.0, 3])
+    for k, v in changes.items():
+        cfg[k] = v if k != "grid" else {**cfg["grid"], **v}
+    path = tmp_path / f"{role}.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def test_a_tpm_of_another_step_is_refused(tmp_path):
+    """2. A TPM built for 1 s with an MDP of dt 0.5 s, in solve and in sweep (its --lkv-config)."""
+    from policy_tools.tpm import TPM
+
+    tpm = TPM.load(TPM_FILE)
+    tpm.provenance = {**tpm.provenance, "step_s": 1.0}
+    tpm_file = tmp_path / "tpm_1s.npz"
+    tpm.save(tpm_file)
+    cfg = _small_cfg(tmp_path)
+    r = _tools("solve", "--config", str(cfg), "--tpm", str(tpm_file), "--out", str(tmp_path / "p.npz"), "--quiet")
+    _expect(r, 2, f"{cfg}: field 'dt' is 0.5 s, but {tpm_file} was built for a step of 1 s", "--step 0.5")
+    assert not (tmp_path / "p.npz").exists()
+    cfg_quarter = _small_cfg(tmp_path, dt=0.25)
+    r = _tools("sweep", "--role", "lkv", "--alpha-agg=0", "--lkv-config", str(cfg_quarter),
+               "--out", str(tmp_path / "z"))
+    _expect(r, 2, f"{cfg_quarter}: field 'dt' is 0.25 s, but {TPM_FILE} was built for a step of 0.5 s")
+    assert not (tmp_path / "z").exists()
+
+
+def test_an_unconverged_policy_does_not_drive(tmp_path):
+    """3. ``solve --max-iter 1`` writes a policy whose report says converged: false; the loader of every
+    driver (evaluate, the ROS driver node: load_policy) refuses it, inspect still reads it."""
+    from policy_tools import load_policy
+    from policy_tools.npzfile import ModelFileError
+    from policy_tools.policy import Policy
+
+    pol = tmp_path / "p.npz"
+    r = _tools("solve", "--config", str(_small_cfg(tmp_path)), "--tpm", str(TPM_FILE), "--out", str(pol),
+               "--max-iter", "1", "--quiet")
+    assert r.returncode == 3 and "converged False in 1 iterations" in r.stdout, r.stdout + r.stderr
+    refusal = f"{pol}: field 'solver.converged' is false (policy iteration stopped after 1 iterations)"
+    r = _tools("evaluate", "--pairs", f"sdp:{pol}/gt", "--runs", "1", "--out", str(tmp_path / "e"))
+    _expect(r, 2, refusal, "larger --max-iter")
+    assert not (tmp_path / "e").exists()
+    with pytest.raises(ModelFileError, match=r"field 'solver.converged' is false"):
+        load_policy(pol)
+    assert load_policy(pol, allow_unconverged=True).meta["solver"]["converged"] is False
+    assert Policy.load(pol).role == "lkv"
+    assert _tools("inspect", str(pol)).returncode == 0
+
+
+def test_a_grid_over_the_memory_budget_is_refused(tmp_path, monkeypatch):
+    """7. A 4e8-state MDP: the solver's arrays are estimated and refused before anything is allocated."""
+    from policy_tools.checks import BudgetError, memory_budget
+    from policy_tools.mdp import MDPConfig
+    from policy_tools.solver import check_memory
+    from policy_tools.tpm import TPM
+
+    grid = {"x_rel": [-40.0, 40.0, 400], "y_rel": [-0.5, 4.5, 100], "vx_rel": [-5.0, 5.0, 100],
+            "vy_rel": [-1.5, 1.5, 10], "v_int": [-7.0, 7.0, 10]}
+    cfg = _small_cfg(tmp_path, grid=grid)
+    r = _tools("solve", "--config", str(cfg), "--tpm", str(TPM_FILE), "--out", str(tmp_path / "p.npz"))
+    _expect(r, 2, f"{cfg}: a solve of its grid 400 x 100 x 100 x 10 x 10 (400,000,000 states) would need about "
+            "53.1 GiB",
+            "over the memory budget of", "LANE_CHANGE_MEMORY_BUDGET")
+    assert not (tmp_path / "p.npz").exists()
+    # the budget: the environment raises (or lowers) it; a bad value is named
+    big = MDPConfig.load(cfg)
+    monkeypatch.setenv("LANE_CHANGE_MEMORY_BUDGET", "1TiB")
+    assert memory_budget() == (2**40, "LANE_CHANGE_MEMORY_BUDGET=1TiB")
+    check_memory(big, TPM.load(TPM_FILE))
+    monkeypatch.setenv("LANE_CHANGE_MEMORY_BUDGET", "lots")
+    with pytest.raises(BudgetError, match="LANE_CHANGE_MEMORY_BUDGET='lots': expected a size such as 16GiB"):
+        memory_budget()
+
+
+def _npy_header(shape: tuple[int, ...], dtype: str = "<f8") -> bytes:
+    import io
+
+    import numpy as np
+
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": dtype, "fortran_order": False, "shape": shape})
+    return buf.getvalue()
+
+
+def test_an_array_header_claiming_73_tib_is_refused_before_loading(tmp_path):
+    """7. A policy whose 'value' header claims 10^13 float64 (73 TiB): refused from the header, by inspect
+    and by the loader, before numpy allocates; an honest array over a (lowered) budget is refused too."""
+    import zipfile
+
+    src = tmp_path / "p.npz"
+    r = _tools("solve", "--config", str(_small_cfg(tmp_path)), "--tpm", str(TPM_FILE), "--out", str(src), "--quiet")
+    assert r.returncode == 0, r.stderr
+    bad = tmp_path / "huge.npz"
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(bad, "w") as zout:
+        for info in zin.infolist():
+            data = zin.read(info)
+            zout.writestr(info.filename, _npy_header((10**13,)) + b"\0" * 16 if info.filename == "value.npy" else data)
+    claim = (f"{bad}: array 'value' claims shape (10000000000000,) of float64 (80,000,000,000,000 bytes) but the "
+             "file holds 16")
+    _expect(_tools("inspect", str(bad)), 2, claim)
+    _expect(_tools("evaluate", "--pairs", f"sdp:{bad}/gt", "--runs", "1", "--out", str(tmp_path / "e")), 2, claim)
+    over = "its arrays would need about"
+    _expect(_tools("inspect", str(src), env={"LANE_CHANGE_MEMORY_BUDGET": "1000B"}), 2, f"{src}: {over}",
+            "over the memory budget of 1000 B (LANE_CHANGE_MEMORY_BUDGET=1000B")
+    assert _tools("inspect", str(src)).returncode == 0
+
+
+def test_the_same_file_twice_is_counted_once(tmp_path, data_dir):
+    """4. build-tpm and validate-tpm given one CommonRoad file twice: its interactions count once."""
+    from policy_tools.tpm import TPM
+
+    f = str(data_dir / "commonroad_ngsim" / "USA_US101-10_1_T-1.xml")
+    g = str(data_dir / "commonroad_ngsim" / "USA_US101-12_1_T-1.xml")
+    once, twice = tmp_path / "once.npz", tmp_path / "twice.npz"
+    for out, files in ((once, [f]), (twice, [f, f])):
+        r = _tools("build-tpm", "--role", "lkv", "--commonroad", *files, "--out", str(out))
+        assert r.returncode == 0, r.stderr
+    a, b = TPM.load(once), TPM.load(twice)
+    assert a.provenance["interactions"] == b.provenance["interactions"] > 0
+    assert a.provenance["samples"] == b.provenance["samples"] and (a.counts == b.counts).all()
+    assert "2 duplicates" in r.stdout
+    v1 = _tools("validate-tpm", "--role", "lkv", "--commonroad", f, g, "--folds", "2")
+    v2 = _tools("validate-tpm", "--role", "lkv", "--commonroad", f, f, g, "--folds", "2")
+    assert v1.returncode == v2.returncode == 0, v1.stderr + v2.stderr
+    first = lambda r: r.stdout.splitlines()[0]  # noqa: E731  "N unique interactions (G groups of files), S samples"
+    assert first(v1) == first(v2) and "2 groups of files" in first(v2)
+
+
+# ---- bag_tools and build-tpm --bag: truncated, bit-flipped, foreign and empty MCAP files ------------
+
+BAG_TOOLS = Path(sys.executable).parent / "bag_tools"
+
+
+def _bag(folder: Path) -> Path:
+    """A small bag of this project's kind (BagWriter, several chunks); returns its .mcap file."""
+    from policy_tools.data.bag import typestore
+    from sim_bridge.recording.bag_writer import BagWriter
+
+    ts = typestore()
+    String = ts.types["std_msgs/msg/String"]
+
+    def cdr(text: str) -> bytes:
+        return bytes(ts.serialize_cdr(String(data=text), "std_msgs/msg/String"))
+
+    with BagWriter(folder, chunk_size=1024) as w:
+        w.add_metadata("run", {"seed": 1})
+        w.add_topic("/run/initial_conditions", "std_msgs/msg/String")
+        w.add_topic("/notes", "std_msgs/msg/String")
+        w.write("/run/initial_conditions", 0, cdr('{"lane_width": 3.5, "dt": 0.05}'))
+        for i in range(300):
+            w.write("/notes", i * 50_000_000, cdr(f"note {i}"))
+    return w.path
+
+
+def _foreign(path: Path) -> None:
+    """A valid MCAP file of another program: JSON messages, no ros2 profile."""
+    import json
+
+    from mcap.writer import Writer
+
+    with path.open("wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="someone else")
+        ch = w.register_channel("/points", "json", w.register_schema("Point", "jsonschema", b'{"type": "object"}'))
+        for i in range(5):
+            w.add_message(ch, log_time=i, publish_time=i, data=json.dumps({"x": i}).encode())
+        w.finish()
+
+
+def _broken(kind: str, folder: Path) -> Path:
+    """A bag folder whose .mcap file is ``kind``; returns the file."""
+    f = _bag(folder)
+    data = f.read_bytes()
+    if kind == "flipped":
+        f.write_bytes(data[:len(data) // 2] + bytes([data[len(data) // 2] ^ 0x04]) + data[len(data) // 2 + 1:])
+    elif kind == "foreign":
+        _foreign(f)
+    elif kind == "empty":
+        f.write_bytes(b"")
+    elif kind == "header-only":  # cut inside the MCAP header record
+        f.write_bytes(data[:20])
+    return f
+
+
+BAD_MCAP = {"flipped": "corrupt MCAP file (CRCValidationError: crc validation failed in",
+            "foreign": "MCAP profile '', expected 'ros2': not a rosbag2 bag",
+            "empty": "empty file, not an MCAP bag",
+            "header-only": "ends before its MCAP header is complete: nothing to read"}
+
+
+@pytest.mark.parametrize("kind", sorted(BAD_MCAP))
+@pytest.mark.parametrize("command", ["info", "reindex", "to-rrd", "build-tpm"])
+def test_a_bad_mcap_is_one_line_and_changes_nothing(tmp_path, kind, command):
+    bag = tmp_path / "bag"
+    f = _broken(kind, bag)
+    before = _tree(tmp_path)
+    if command == "build-tpm":
+        r = _tools("build-tpm", "--role", "lkv", "--bag", str(bag), "--out", str(tmp_path / "t.npz"))
+        prefix = "policy-tools build-tpm: error: "
+    else:
+        r = subprocess.run([str(BAG_TOOLS), command, str(bag)], capture_output=True, text=True, timeout=120)
+        prefix = f"bag_tools {command}: "
+    _expect(r, 2, f"{prefix}{f}: {BAD_MCAP[kind]}")
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert _tree(tmp_path) == before  # reindex did not rewrite it, to-rrd wrote no .rrd
+
+
+def test_a_foreign_mcap_is_not_reindexed_and_a_killed_bag_is(tmp_path):
+    """A truncated bag (a killed recorder's) is read up to its last complete chunk and reindexed once;
+    a second reindex, a bare .mcap file and an -o under a file are refused without changes."""
+    bag = tmp_path / "bag"
+    f = _bag(bag)
+    whole = f.read_bytes()
+    f.write_bytes(whole[:len(whole) // 2])
+    r = subprocess.run([str(BAG_TOOLS), "info", str(bag)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "ends early (not closed by its recorder)" in r.stdout, r.stdout + r.stderr
+    n = int(r.stdout.split("messages: ")[1].split()[0])
+    assert 0 < n < 301
+    refused = [(["reindex", str(f)], f"bag_tools reindex: {f}: reindex takes a bag folder (metadata.yaml and its "
+                                     f".mcap file), not a file"),
+               (["to-rrd", str(bag), "-o", str(f / "run.rrd")],
+                f"bag_tools to-rrd: --out {f / 'run.rrd'}: {f} is a file")]
+    for args, message in refused:
+        before = _tree(tmp_path)
+        r = subprocess.run([str(BAG_TOOLS), *args], capture_output=True, text=True, timeout=120)
+        _expect(r, 2, message)
+        assert _tree(tmp_path) == before
+    r = subprocess.run([str(BAG_TOOLS), "reindex", str(bag)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and f"{n} messages; original kept as {f.name}.unindexed" in r.stdout, r.stderr
+    r = subprocess.run([str(BAG_TOOLS), "info", str(bag)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and f"messages: {n} " in r.stdout and "ends early" not in r.stdout
+    before = _tree(tmp_path)
+    r = subprocess.run([str(BAG_TOOLS), "reindex", str(bag)], capture_output=True, text=True, timeout=120)
+    _expect(r, 2, f"{f.name}.unindexed exists already (reindexed before)")
+    assert _tree(tmp_path) == before

@@ -12,12 +12,15 @@ learned from people who drove in the simulator.
 """
 from __future__ import annotations
 
+import io
 import json
 import logging
+import struct
+import zlib
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Iterator, NamedTuple
+from typing import Any, BinaryIO, Iterator, NamedTuple
 
 import numpy as np
 
@@ -96,41 +99,123 @@ def read_bag(path: str | Path, topics: set[str] | None = None,
     return iter(out)
 
 
+MAGIC = b"\x89MCAP0\r\n"
+SCHEMA_ENCODINGS = ("ros2msg", "ros2idl")
+
+
+def _complete_end(fh: BinaryIO, size: int) -> int:
+    """Where the last complete top-level record of an unfinished file ends (records are opcode, length, body)."""
+    pos = len(MAGIC)
+    while pos + 9 <= size:
+        fh.seek(pos)
+        _, length = struct.unpack("<BQ", fh.read(9))
+        if pos + 9 + length > size:
+            break
+        pos += 9 + length
+    return pos
+
+
+class _Prefix(io.RawIOBase):
+    """The first ``n`` bytes of a file, as a stream."""
+
+    def __init__(self, fh: BinaryIO, n: int) -> None:
+        self.fh, self.left = fh, n
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b) -> int:
+        k = self.fh.readinto(memoryview(b)[:min(len(b), self.left)])
+        self.left -= k
+        return k
+
+
 def _read_file(f: Path, topics: set[str] | None, contents: BagContents) -> list[BagMessage]:
-    from mcap.exceptions import McapError
-    from mcap.records import Channel, Message, Metadata, Schema
+    """The messages of one file.  A file without its closing magic (a killed recorder) is read up to its
+    last complete record; anything else that cannot be read (a bad CRC, a malformed record, an MCAP that
+    is not a rosbag2 bag of CDR messages) is a :class:`DataError` naming the file."""
+    from mcap.exceptions import EndOfFile
+    from mcap.records import Footer, Header
     from mcap.stream_reader import StreamReader
 
-    schemas: dict[int, str] = {}
-    channels: dict[int, tuple[str, str]] = {}
-    out: list[BagMessage] = []
+    size = f.stat().st_size
+    if size == 0:
+        raise DataError(f"{f}: empty file, not an MCAP bag")
+    state = _FileState(f, topics, contents)
     with f.open("rb") as fh:
-        if fh.read(8) != b"\x89MCAP0\r\n":
+        if fh.read(len(MAGIC)) != MAGIC:
             raise DataError(f"{f}: not an MCAP file (bad magic)")
+        fh.seek(max(0, size - len(MAGIC)))
+        closed = size >= 2 * len(MAGIC) and fh.read(len(MAGIC)) == MAGIC  # a finished file ends with the magic
+        end = size if closed else _complete_end(fh, size)
         fh.seek(0)
+        stream = _Prefix(fh, end)
+        header = footer = False
         try:
-            for rec in StreamReader(fh, skip_magic=False, emit_chunks=False).records:
-                if isinstance(rec, Schema):
-                    schemas[rec.id] = rec.name
-                elif isinstance(rec, Channel):
-                    msgtype = schemas.get(rec.schema_id, "")
-                    if rec.message_encoding != "cdr" or not msgtype:
-                        raise DataError(f"{f}: channel {rec.topic} has encoding {rec.message_encoding!r} and "
-                                        f"schema {msgtype!r}; expected cdr with a ros2msg schema")
-                    channels[rec.id] = (rec.topic, msgtype)
-                    contents.topics[rec.topic] = msgtype
-                    contents.qos[rec.topic] = rec.metadata.get("offered_qos_profiles", "")
-                elif isinstance(rec, Message):
-                    topic, msgtype = channels[rec.channel_id]
-                    if topics is None or topic in topics:
-                        out.append(BagMessage(topic, msgtype, rec.log_time, bytes(rec.data)))
-                elif isinstance(rec, Metadata):
-                    contents.metadata[rec.name] = dict(rec.metadata)
-        except (McapError, EOFError, ValueError) as exc:  # EndOfFile, a half-written chunk, a bad CRC
-            contents.truncated[str(f)] = len(out)
-            log.warning("%s: file ends early (%s: %s); read %d messages up to the last complete chunk",
-                        f, type(exc).__name__, exc or "end of file", len(out))
-    return out
+            for rec in StreamReader(io.BufferedReader(stream), validate_crcs=True, record_size_limit=size).records:
+                header |= isinstance(rec, Header)
+                footer |= isinstance(rec, Footer)
+                state.add(rec)
+                if closed and isinstance(rec, Footer) and rec.summary_start and rec.summary_crc:
+                    here = fh.tell()
+                    fh.seek(rec.summary_start)  # the CRC covers the summary and the footer up to the CRC itself
+                    if zlib.crc32(fh.read(max(0, size - 12 - rec.summary_start))) != rec.summary_crc:
+                        raise DataError(f"{f}: corrupt MCAP file (the summary section's CRC does not match)")
+                    fh.seek(here)
+        except DataError:
+            raise
+        except EndOfFile:
+            if closed or footer or stream.left:
+                raise DataError(f"{f}: corrupt MCAP file (a record runs past the end of the file)") from None
+            if not header:
+                raise DataError(f"{f}: ends before its MCAP header is complete: nothing to read") from None
+            contents.truncated[str(f)] = len(state.out)
+            log.warning("%s: file ends early; read %d messages up to the last complete chunk", f, len(state.out))
+        except Exception as exc:  # a bad CRC, a chunk that does not decompress, a malformed record
+            raise DataError(f"{f}: corrupt MCAP file ({type(exc).__name__}: {exc})") from None
+    return state.out
+
+
+@dataclass
+class _FileState:
+    """The schemas, channels and messages read so far from one file, each record checked as it comes."""
+
+    f: Path
+    topics: set[str] | None
+    contents: BagContents
+    schemas: dict[int, str] = field(default_factory=dict)
+    channels: dict[int, tuple[str, str]] = field(default_factory=dict)
+    out: list[BagMessage] = field(default_factory=list)
+
+    def add(self, rec: Any) -> None:
+        from mcap.records import Channel, Header, Message, Metadata, Schema
+
+        f = self.f
+        if isinstance(rec, Header):
+            if rec.profile != "ros2":
+                raise DataError(f"{f}: MCAP profile {rec.profile!r}, expected 'ros2': not a rosbag2 bag")
+        elif isinstance(rec, Schema):
+            if rec.encoding not in SCHEMA_ENCODINGS:
+                raise DataError(f"{f}: schema {rec.name!r} has encoding {rec.encoding!r}, expected one of "
+                                f"{SCHEMA_ENCODINGS}: not a rosbag2 bag")
+            self.schemas[rec.id] = rec.name
+        elif isinstance(rec, Channel):
+            msgtype = self.schemas.get(rec.schema_id, "")
+            if rec.message_encoding != "cdr" or not msgtype:
+                raise DataError(f"{f}: channel {rec.topic} has encoding {rec.message_encoding!r} and "
+                                f"schema {msgtype!r}; expected cdr with a ros2msg schema")
+            self.channels[rec.id] = (rec.topic, msgtype)
+            self.contents.topics[rec.topic] = msgtype
+            self.contents.qos[rec.topic] = rec.metadata.get("offered_qos_profiles", "")
+        elif isinstance(rec, Message):
+            if rec.channel_id not in self.channels:
+                raise DataError(f"{f}: corrupt MCAP file (a message on channel {rec.channel_id}, which no channel "
+                                f"record defines)")
+            topic, msgtype = self.channels[rec.channel_id]
+            if self.topics is None or topic in self.topics:
+                self.out.append(BagMessage(topic, msgtype, rec.log_time, bytes(rec.data)))
+        elif isinstance(rec, Metadata):
+            self.contents.metadata[rec.name] = dict(rec.metadata)
 
 
 # ---- bags of this simulator as driving data ------------------------------------------------------

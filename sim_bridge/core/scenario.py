@@ -36,6 +36,16 @@ class NoiseSpec:
     sigma_vy: float = 0.2
 
 
+def check_steps(dt: float, decision_dt: float, names: tuple[str, str] = ("dt", "decision_dt")) -> None:
+    """The simulation step in [0.01, 0.05] s and the decision period a whole multiple of it; ``names``
+    are what the message calls them (the fields, or a tool's options)."""
+    if not 0.01 - 1e-12 <= dt <= 0.05 + 1e-12:
+        raise ValueError(f"{names[0]} must be in [0.01, 0.05] s, got {dt}")
+    n = decision_dt / dt
+    if abs(n - round(n)) > 1e-9 or round(n) < 1:
+        raise ValueError(f"{names[1]} ({decision_dt}) must be a multiple of {names[0]} ({dt})")
+
+
 @dataclass(frozen=True)
 class ScenarioConfig:
     dt: float = 0.05
@@ -52,11 +62,7 @@ class ScenarioConfig:
     tracking: TrackerSpec = field(default_factory=TrackerSpec)
 
     def __post_init__(self) -> None:
-        if not 0.01 - 1e-12 <= self.dt <= 0.05 + 1e-12:
-            raise ValueError(f"dt must be in [0.01, 0.05] s, got {self.dt}")
-        n = self.decision_dt / self.dt
-        if abs(n - round(n)) > 1e-9 or round(n) < 1:
-            raise ValueError(f"decision_dt ({self.decision_dt}) must be a multiple of dt ({self.dt})")
+        check_steps(self.dt, self.decision_dt)
         if self.condition not in CONDITIONS:
             raise ValueError(f"condition must be one of {CONDITIONS}, got {self.condition!r}")
 

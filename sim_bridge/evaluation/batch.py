@@ -15,6 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from policy_tools import load_policy
+from policy_tools.checks import require_memory
 from policy_tools.defaults import resolve_policy
 from policy_tools.execution import executor
 
@@ -24,6 +25,17 @@ from ..core.scenario import ScenarioConfig, Simulation, initial_conditions, summ
 
 LKV_CHOICES = ("idm", "sdp", "scripted")
 LCV_CHOICES = ("gt", "sdp", "scripted")
+#: memory a run's result takes until the tables are made (measured: 4.6 KiB kept, 5.2 KiB at the peak)
+RUN_BYTES = 8 * 1024
+
+
+def check_runs(n_pairs: int, n_conditions: int, runs: int, option: str = "runs") -> None:
+    """At least one run, and all runs' results within the memory budget (``option`` names ``runs``)."""
+    if runs < 1:
+        raise ValueError(f"{option} must be at least 1, got {runs}")
+    total = n_pairs * n_conditions * runs
+    require_memory(total * RUN_BYTES, f"{option} {runs}: {total:,} runs ({n_pairs} pairs x {n_conditions} "
+                                      f"conditions) at ~{RUN_BYTES // 1024} KiB of results each")
 
 
 @lru_cache(maxsize=16)
@@ -83,6 +95,7 @@ def run_batch(pairs: Iterable[tuple[str, str]], conditions: Iterable[str], runs:
     """All runs of every (pair, condition); the same seeds ``seed .. seed + runs - 1`` for each, on the
     local process pool or a Dask cluster (``scheduler``, see :mod:`policy_tools.execution`)."""
     pairs, conditions = list(pairs), list(conditions)
+    check_runs(len(pairs), len(conditions), runs)
     drivers = {}
     for lkv, lcv in pairs:  # resolve (and solve, if needed) the policies once, before any worker starts
         drivers[lkv, lcv] = (resolve("lkv", lkv), resolve("lcv", lcv))

@@ -9,12 +9,13 @@ from pathlib import Path
 
 import numpy as np
 
+from policy_tools.checks import check_out_folder
 from policy_tools.defaults import load_human_reference
 from policy_tools.execution import SCHEDULER_HELP
 
-from ..core.scenario import CONDITIONS, ScenarioConfig
+from ..core.scenario import CONDITIONS, ScenarioConfig, check_steps
 from . import report
-from .batch import LCV_CHOICES, LKV_CHOICES, aggregate, run_batch, run_one
+from .batch import LCV_CHOICES, LKV_CHOICES, aggregate, check_runs, run_batch, run_one
 
 DEFAULT_PAIRS = "idm/gt,idm/sdp,sdp/gt,sdp/sdp"
 
@@ -62,7 +63,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--conditions", type=parse_conditions, default=list(CONDITIONS),
                    help="comma-separated: nominal (perfect information) and/or harsh (near-collision starts, noisy sensing)")
     p.add_argument("--seed", type=int, default=0, help="first seed; run i uses seed + i for every pair (default 0)")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--out", type=Path, required=True, help="output folder (new or empty)")
     p.add_argument("--dt", type=float, default=ScenarioConfig.dt, help="simulation step, s (0.01-0.05; default 0.05)")
     p.add_argument("--decision-dt", type=float, default=ScenarioConfig.decision_dt,
                    help="decision period of every driver, s (a multiple of --dt; default 0.1)")
@@ -83,16 +84,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_evaluate(a: argparse.Namespace) -> int:
-    out: Path = a.out
-    out.mkdir(parents=True, exist_ok=True)
+    check_steps(a.dt, a.decision_dt, ("--dt", "--decision-dt"))
     cfg = ScenarioConfig(dt=a.dt, decision_dt=a.decision_dt, vehicle_model=a.vehicle_model, tracker=not a.no_tracker)
-    if a.runs < 1:
-        raise SystemExit(f"evaluate: --runs must be at least 1, got {a.runs}")
     study = _character_pairs(a)
     pairs = study[0] if study else a.pairs
+    check_runs(len(pairs), len(a.conditions), a.runs, "--runs")
+    out: Path = check_out_folder(a.out)
     t0 = time.perf_counter()
     results = run_batch(pairs, a.conditions, a.runs, a.seed, cfg, workers=a.workers or None, scheduler=a.scheduler)
     wall = time.perf_counter() - t0
+    out.mkdir(parents=True, exist_ok=True)
     rows = [aggregate(lkv, lcv, cond, runs) for (lkv, lcv, cond), runs in results.items()]
     ks = human_ks(results, rows)
     report.write_csv(rows, out / "results.csv")
@@ -205,7 +206,7 @@ def add_human_arguments(p: argparse.ArgumentParser) -> None:
                    help="CommonRoad files or folders (default: the shipped TPMs' sources)")
     p.add_argument("--folds", type=int, default=5,
                    help="grouped folds: each SDP policy is solved against a TPM of the other folds (default 5)")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--out", type=Path, required=True, help="output folder (new or empty)")
 
 
 def add_replay_arguments(p: argparse.ArgumentParser) -> None:
@@ -255,6 +256,7 @@ def _sdp_policies(role: str, arg: str, per, fold, shipped, progress: bool = True
 def run_replay(a: argparse.Namespace) -> int:
     from . import replay as rp
 
+    check_out_folder(a.out)
     cases, per, fold, shipped = _human_data(a)
     names = [m.strip() for m in (a.driver or DEFAULT_MODELS[a.role]).split(",") if m.strip()]
     models = {}
@@ -306,6 +308,7 @@ def run_calibrate(a: argparse.Namespace) -> int:
         comforts = [float(v) for v in a.comfort.split(",")]
     except ValueError:
         raise SystemExit(f"calibrate: --safety-scale {a.safety_scale!r} / --comfort {a.comfort!r}: comma-separated numbers") from None
+    check_out_folder(a.out)
     cases, per, fold, shipped = _human_data(a)
     res = calibrate(cases, fold, a.role, fold_tpms(per, fold, shipped), scales, comforts, a.workers,
                     scheduler=a.scheduler)

@@ -14,6 +14,7 @@ import os
 import shutil
 import struct
 import sys
+import tempfile
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -22,6 +23,7 @@ from typing import Any
 import yaml
 
 from policy_tools.data.bag import BagContents, read_bag, typestore
+from policy_tools.data.tracks import DataError
 
 #: offered QoS as rosbag2 (Jazzy) writes it; durations "infinite" as rmw reports them
 _INFINITE = {"sec": 9223372036, "nsec": 854775807}
@@ -103,7 +105,8 @@ class BagWriter:
         kind = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
         if self.compression not in kind:
             raise ValueError(f"compression {self.compression!r}: expected one of {sorted(kind)}")
-        self._w = Writer(self._file, chunk_size=self.chunk_size, compression=kind[self.compression])
+        self._w = Writer(self._file, chunk_size=self.chunk_size, compression=kind[self.compression],
+                         enable_data_crcs=True)  # a closed bag's every byte is covered by a CRC
         self._w.start(profile=Profile.ROS2, library="lane_change_sim bag_writer")
         self._schemas: dict[str, int] = {}
         self.start_ns: int | None = None
@@ -181,26 +184,38 @@ class BagWriter:
 
 def reindex(folder: str | Path) -> BagContents:
     """Rewrite a bag whose recorder was killed into a complete one (every readable message, the metadata
-    records, a summary); the original file is kept beside it as ``<name>.mcap.unindexed``."""
+    records, a summary); the original file is kept beside it as ``<name>.mcap.unindexed``.  Nothing is
+    changed unless the bag reads as a rosbag2 bag and its complete copy has been written."""
     folder = Path(folder)
+    if not folder.is_dir():
+        raise DataError(f"{folder}: reindex takes a bag folder (metadata.yaml and its .mcap file)"
+                        + (", not a file" if folder.exists() else ": no such folder"))
     contents = BagContents()
     msgs = list(read_bag(folder, None, contents))
     if len(contents.files) != 1:
-        raise ValueError(f"{folder}: reindex handles bags of one .mcap file, found {len(contents.files)}")
+        raise DataError(f"{folder}: reindex handles bags of one .mcap file, found {len(contents.files)}")
     src = contents.files[0]
     keep = src.with_name(src.name + ".unindexed")
+    if keep.exists():
+        raise DataError(f"{folder}: {keep.name} exists already (reindexed before); move it away to reindex again")
+    tmp = Path(tempfile.mkdtemp(prefix=folder.name + ".reindex-", dir=folder.parent))
+    try:
+        w = BagWriter(tmp, file_name=src.name)
+        for topic, msgtype in contents.topics.items():
+            w.add_topic(topic, msgtype, yaml.safe_load(contents.qos.get(topic) or "null"))
+        for name, values in contents.metadata.items():
+            if name != "rosbag2":
+                w.add_metadata(name, values)
+        for m in msgs:
+            w.write(m.topic, m.log_time, m.data)
+        w.close()
+    except KeyError as exc:  # a message type this reader does not know
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise DataError(f"{folder}: {exc.args[0] if exc.args else exc}") from None
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     shutil.move(src, keep)
-    (folder / "metadata.yaml").unlink(missing_ok=True)
-    tmp = folder.with_name(folder.name + ".reindex")
-    w = BagWriter(tmp, file_name=src.name)
-    for topic, msgtype in contents.topics.items():
-        w.add_topic(topic, msgtype, yaml.safe_load(contents.qos.get(topic) or "null"))
-    for name, values in contents.metadata.items():
-        if name != "rosbag2":
-            w.add_metadata(name, values)
-    for m in msgs:
-        w.write(m.topic, m.log_time, m.data)
-    w.close()
     shutil.move(w.path, src)
     shutil.move(tmp / "metadata.yaml", folder / "metadata.yaml")
     tmp.rmdir()

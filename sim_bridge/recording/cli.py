@@ -2,7 +2,11 @@
 
   bag_tools info BAG               topics, types, message counts, duration, metadata records
   bag_tools reindex BAG            complete a bag whose recorder was killed (like `ros2 bag reindex`)
-  bag_tools to-rrd BAG [-o FILE]   the run as a Rerun recording (default BAG/run.rrd)
+  bag_tools to-rrd BAG [-o FILE]   the run as a Rerun recording (default BAG/run.rrd, FILE.rrd for a bare .mcap)
+
+A file that is not a bag of this kind (empty, corrupt, another program's MCAP) is a one-line error (exit
+2) and nothing is written or changed; a file that ends early (a killed recorder) is read up to its last
+complete chunk.
 """
 from __future__ import annotations
 
@@ -12,6 +16,7 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+from policy_tools.checks import check_out_file
 from policy_tools.data.bag import BagContents, read_bag
 from policy_tools.data.tracks import DataError
 
@@ -45,7 +50,8 @@ def _reindex(a: argparse.Namespace) -> int:
 def _to_rrd(a: argparse.Namespace) -> int:
     from .rerun_view import bag_to_rrd
 
-    out = a.out or str(Path(a.bag) / "run.rrd")
+    bag = Path(a.bag)
+    out = str(check_out_file(a.out or (bag / "run.rrd" if bag.is_dir() else bag.with_suffix(".rrd")), "--out"))
     n = bag_to_rrd(a.bag, out)
     print(f"wrote {out} from {n} messages; open it with `rerun {out}` (or `rerun --serve-web {out}` for the web viewer)")
     return 0
@@ -53,13 +59,14 @@ def _to_rrd(a: argparse.Namespace) -> int:
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bag_tools", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--debug", action="store_true", help="show the Python traceback of an error")
     sub = p.add_subparsers(dest="cmd", required=True)
     for name, fn, text in (("info", _info, "what a bag holds"), ("reindex", _reindex, "complete a killed bag"),
                            ("to-rrd", _to_rrd, "convert to a Rerun recording")):
         s = sub.add_parser(name, help=text)
         s.add_argument("bag", help="bag folder (metadata.yaml + .mcap) or .mcap file")
         if name == "to-rrd":
-            s.add_argument("-o", "--out", help="output .rrd (default BAG/run.rrd)")
+            s.add_argument("-o", "--out", help="output .rrd (default BAG/run.rrd, or FILE.rrd beside a bare .mcap)")
         s.set_defaults(fn=fn)
     return p
 
@@ -69,7 +76,9 @@ def main(argv: list[str] | None = None) -> int:
     a = parser().parse_args(argv)
     try:
         return a.fn(a)
-    except (DataError, ValueError, OSError) as exc:
+    except (DataError, ValueError, OSError, RuntimeError) as exc:  # RuntimeError: rerun's I/O errors
+        if a.debug:
+            raise
         print(f"bag_tools {a.cmd}: {exc}", file=sys.stderr)
         return 2
 

@@ -186,11 +186,12 @@ def bag_to_rrd(bag: str, out: str, recording_id: str | None = None) -> int:
 
     from policy_tools.data.bag import decode, read_bag
 
+    msgs = list(read_bag(bag, set(TOPICS)))  # read (and check) the bag before the recording is created
     rec = rr.RecordingStream("lane_change_sim", recording_id=recording_id or Path(bag).resolve().name)
     rec.save(out, default_blueprint=blueprint())
     view = RunView(rec)
     n = 0
-    for m in read_bag(bag, set(TOPICS)):
+    for m in msgs:
         view.on_message(m.topic, decode(m))
         n += 1
     rec.flush()
