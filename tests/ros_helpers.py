@@ -1,5 +1,5 @@
 """Helpers of the ROS tests: an isolated environment per run, the scenario script, stray-process check,
-and an independent rclpy subscriber."""
+an independent rclpy subscriber, and every step's odometry (from it or from a bag) against the core's trace."""
 from __future__ import annotations
 
 import os
@@ -8,6 +8,7 @@ import sys
 import threading
 from pathlib import Path
 
+import numpy as np
 import rclpy
 from conftest import REPO
 
@@ -78,3 +79,39 @@ class Listener:
 
 def run_script(args: list[str], env: dict[str, str], timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run(["bash", str(SCRIPT), *args], env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def bag_odometry(bag: Path, dt_ns: int = 50_000_000) -> dict[str, dict[int, tuple[float, float, float, float]]]:
+    """Both vehicles' odometry of every step in a recorded bag (k -> x, y, vx, vy road frame), read with
+    the project's bag reader.  A step the vehicle repeated (the clock repeats a step while it waits) must
+    have gone out with the same bytes each time."""
+    from lane_change_sim.common import from_odometry
+    from policy_tools.data.bag import decode, read_bag
+
+    odom: dict[str, dict[int, tuple[float, float, float, float]]] = {"lkv": {}, "lcv": {}}
+    raw: dict[tuple[str, int], bytes] = {}
+    for m in read_bag(bag, {"/lkv/odom", "/lcv/odom"}):
+        role, o = m.topic.split("/")[1], decode(m)
+        k = round((o.header.stamp.sec * 10**9 + o.header.stamp.nanosec) / dt_ns)
+        assert raw.setdefault((role, k), m.data) == m.data, f"{m.topic}: step {k} repeated with other content"
+        s = from_odometry(o)
+        odom[role][k] = (s.x, s.y, s.vx, s.vy)
+    return odom
+
+
+def assert_odometry_is_the_trace(odom: dict[str, dict[int, tuple]], direct: dict, tol: float = 1e-9) -> float:
+    """Every step's x, y, vx, vy of both vehicles (``odom``: role -> k -> tuple, from a bag or a Listener)
+    against the in-process core's trace (``run_one(..., keep_trace=True)``); returns the largest difference."""
+    tr, n = direct["trace"], direct["steps"]
+    worst = 0.0
+    for role in ("lkv", "lcv"):
+        missing = sorted(set(range(n)) - set(odom[role]))
+        assert not missing, f"{role}: odometry missing for steps {missing[:10]}"
+        got = np.array([odom[role][k] for k in range(n)])
+        want = np.stack([tr[role][f] for f in ("x", "y", "vx", "vy")], axis=1)
+        assert got.shape == want.shape, (role, got.shape, want.shape)
+        diff = np.abs(got - want)
+        k, f = np.unravel_index(np.argmax(diff), diff.shape)
+        assert diff[k, f] < tol, f"{role} step {k} {('x', 'y', 'vx', 'vy')[f]}: {got[k, f]!r} != core {want[k, f]!r}"
+        worst = max(worst, float(diff[k, f]))
+    return worst

@@ -148,7 +148,9 @@ def test_killed_recorder_leaves_a_readable_bag(tmp_path):
     shutil.copy(bag / "killed_0.mcap", snapshot)  # the file as the killed recorder left it
     listed = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]
     rc = p.wait(timeout=60)
-    assert rc == 0, p.stderr.read()  # the run itself goes on and completes
+    assert rc == 21, p.stderr.read()  # the run itself goes on and completes; its record does not
+    summary = json.loads((bag / "summary.json").read_text())
+    assert summary["end_reason"] == "completed" and summary["observer_faults"][0]["node"] == "/mcap_recorder"
     # an independent streaming reader reads the unfinished file up to its last complete chunk
     from mcap.exceptions import EndOfFile
     from mcap.stream_reader import StreamReader

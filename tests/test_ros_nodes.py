@@ -18,7 +18,15 @@ import pytest
 from conftest import REPO
 
 rclpy = pytest.importorskip("rclpy", reason="ROS 2 (rclpy) is not installed: pip install -e '.[ros]'")
-from ros_helpers import SCRIPT, Listener, node_processes, ros_env, run_script  # noqa: E402
+from ros_helpers import (  # noqa: E402
+    SCRIPT,
+    Listener,
+    assert_odometry_is_the_trace,
+    bag_odometry,
+    node_processes,
+    ros_env,
+    run_script,
+)
 
 @pytest.mark.parametrize("lkv,lcv,seed", [("sdp", "sdp", 7), ("idm", "gt", 3)])
 def test_networked_run_matches_the_core_step_for_step(tmp_path, lkv, lcv, seed):
@@ -50,38 +58,7 @@ def test_networked_run_matches_the_core_step_for_step(tmp_path, lkv, lcv, seed):
     # the independent subscriber: /clock moves by exactly dt, and both vehicles' odometry every step
     ticks = np.unique(rec.clock)
     assert np.all(np.diff(ticks) == 50_000_000) and len(ticks) >= direct["steps"] - 1
-    tr = direct["trace"]
-    n = direct["steps"]
-    for role in ("lkv", "lcv"):
-        assert set(range(n)) <= set(rec.odom[role]), f"{role}: odometry missing for some steps"
-        got = np.array([rec.odom[role][k] for k in range(n)])
-        want = np.stack([tr[role][f] for f in ("x", "y", "vx", "vy")], axis=1)
-        assert np.max(np.abs(got - want)) < 1e-9
-    assert not node_processes()
-
-
-def test_killed_vehicle_ends_the_run_naming_it(tmp_path):
-    env = ros_env()
-    out = tmp_path / "run"
-    p = subprocess.Popen(["bash", str(SCRIPT), "--seed", "1", "--duration", "600", "--realtime", "0.2", "--out", str(out)], env=env,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    pid = None
-    deadline = time.monotonic() + 60
-    while pid is None and time.monotonic() < deadline:  # wait until the run is under way, then kill the LKV
-        time.sleep(0.5)
-        if (out / "logs" / "lkv-vehicle_dynamics.log").exists():
-            for line in node_processes():
-                if "vehicle_dynamics" in line and "__ns:=/lkv" in line:
-                    pid = int(line.split()[0])
-    assert pid is not None
-    time.sleep(5.0)  # past the clock's start hold: the run is moving (5 s of wall time = 1 s simulated)
-    killed_at = time.monotonic()
-    os.kill(pid, signal.SIGKILL)
-    rc = p.wait(timeout=60)
-    assert rc == 20, p.stderr.read()
-    assert time.monotonic() - killed_at < 15  # the clock's answer timeout is 3 s
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["end_reason"] == "fault" and "/lkv/vehicle_dynamics" in summary["fault"]
+    assert_odometry_is_the_trace(rec.odom, direct)
     assert not node_processes()
 
 
@@ -123,15 +100,67 @@ def _sh(*cmd: str) -> subprocess.CompletedProcess:
     return subprocess.run(list(cmd), capture_output=True, text=True, timeout=30)
 
 
+LOSSY = {"delay": 0.020, "loss": 0.10}  # on each end of the veth, as `netem delay 20ms loss 10%` would be
+LOSSY_LINK = Path(__file__).parent / "lossy_link.py"
+
+
+def _stop_everything_in(ns: str) -> None:
+    """SIGTERM, then SIGKILL, to the processes this test started in namespace ``ns`` (by their pids)."""
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        pids = [int(p) for p in _sh("ip", "netns", "pids", ns).stdout.split()]
+        for pid in pids:
+            try:
+                os.kill(pid, sig)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + 5
+        while pids and _sh("ip", "netns", "pids", ns).stdout.split() and time.monotonic() < deadline:
+            time.sleep(0.1)
+
+
+class _LossyLink:
+    """Both ends of the veth lose and delay what they send (tests/lossy_link.py: this kernel has no netem)."""
+
+    def __init__(self, tag: str, ends: list[tuple[str, str]], tmp: Path) -> None:
+        self.procs: list[tuple[str, subprocess.Popen, Path]] = []
+        for i, (ns, dev) in enumerate(ends):
+            assert _sh("ip", "netns", "exec", ns, "iptables", "-A", "OUTPUT", "-o", dev, "-j", "NFQUEUE",
+                       "--queue-num", "0").returncode == 0
+            ready, stats = tmp / f"{tag}{i}.ready", tmp / f"{tag}{i}.json"
+            p = subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, str(LOSSY_LINK),
+                                  "--delay", str(LOSSY["delay"]), "--loss", str(LOSSY["loss"]), "--seed", str(i),
+                                  "--ready", str(ready), "--stats", str(stats)])
+            self.procs.append((ns, p, stats))
+            deadline = time.monotonic() + 10
+            while not ready.exists() and p.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert ready.exists(), f"lossy_link.py did not bind its queue in {ns}"
+
+    def stop(self) -> dict[str, dict]:
+        """Stop both ends (the link then drops everything); their counters."""
+        out = {}
+        for ns, p, stats in self.procs:
+            if p.poll() is None:
+                p.terminate()
+                p.wait(timeout=10)
+            out[ns] = json.loads(stats.read_text()) if stats.exists() else {}
+        return out
+
+
 @pytest.fixture()
-def two_hosts():
-    """Two network namespaces joined by a veth pair, 198.51.100.1 and 198.51.100.2; deleted afterwards."""
+def two_hosts(request, tmp_path_factory):
+    """Two network namespaces joined by a veth pair, 198.51.100.1 and 198.51.100.2; deleted afterwards.
+    Parametrised indirectly: "clean", or "lossy" (each end delays what it sends by 20 ms and loses 10 %)."""
+    link = getattr(request, "param", "clean")
     if os.geteuid() != 0 or not shutil.which("ip"):
         pytest.skip("network namespaces need root and iproute2")
+    if link == "lossy" and not shutil.which("iptables"):
+        pytest.skip("the lossy link needs iptables (NFQUEUE)")
     tag = f"lcs{os.getpid() % 100000}"
     a, b = f"{tag}a", f"{tag}b"
     if _sh("ip", "netns", "add", a).returncode:
         pytest.skip("ip netns add is not permitted here")
+    lossy = None
     try:
         assert _sh("ip", "netns", "add", b).returncode == 0
         assert _sh("ip", "link", "add", f"{tag}x", "type", "veth", "peer", "name", f"{tag}y").returncode == 0
@@ -140,29 +169,41 @@ def two_hosts():
             assert _sh("ip", "-n", ns, "addr", "add", addr, "dev", dev).returncode == 0
             assert _sh("ip", "-n", ns, "link", "set", dev, "up").returncode == 0
             assert _sh("ip", "-n", ns, "link", "set", "lo", "up").returncode == 0
-        yield a, b
+        if link == "lossy":
+            lossy = _LossyLink(tag, [(a, f"{tag}x"), (b, f"{tag}y")], tmp_path_factory.mktemp("link"))
+        yield a, b, lossy
     finally:
-        _sh("ip", "netns", "del", a)
-        _sh("ip", "netns", "del", b)
+        if lossy is not None:
+            lossy.stop()
+        for ns in (a, b):  # a failed run may have left its nodes: they would outlive `ip netns del`
+            _stop_everything_in(ns)
+            _sh("ip", "netns", "del", ns)  # takes the veth and the iptables rules with it
 
 
+@pytest.mark.parametrize("two_hosts", ["clean", "lossy"], indirect=True)
 def test_two_hosts_over_a_veth(tmp_path, two_hosts):
-    """The LKV's processes on one host, the LCV's and the clock/supervisor on the other."""
+    """The LKV's processes on one host, the LCV's and the clock/supervisor on the other; the bag the core
+    host records equals the in-process core step for step, also over a link that delays and loses packets."""
     from sim_bridge.core.scenario import ScenarioConfig
     from sim_bridge.evaluation.batch import run_one
 
-    host_a, host_b = two_hosts
+    host_a, host_b, lossy = two_hosts
     env = ros_env()
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"  # inside the namespaces: only lo and the veth exist
+    env.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)  # --network selects config/fastdds_network.xml itself
+
     def start(ns: str, groups: str, out: Path) -> subprocess.Popen:
         return subprocess.Popen(["ip", "netns", "exec", ns, "bash", str(SCRIPT), "--network", "--only", groups,
-                                 "--seed", "5", "--out", str(out), "--start-delay", "3"], env=env,
+                                 "--seed", "5", "--no-rrd", "--out", str(out), "--start-delay", "3"], env=env,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.monotonic()
     pa = start(host_a, "lkv", tmp_path / "a")
     pb = start(host_b, "core,lcv", tmp_path / "b")
     rc_b = pb.wait(timeout=120)
     rc_a = pa.wait(timeout=30)
-    direct = run_one("sdp", "sdp", 5, ScenarioConfig())
+    wall = time.monotonic() - t0
+    link = lossy.stop() if lossy else {}
+    direct = run_one("sdp", "sdp", 5, ScenarioConfig(), keep_trace=True)
     assert rc_b == {"completed": 0, "collision": 10, "timeout": 11}[direct["end_reason"]], pb.stderr.read()
     assert rc_a == 0, pa.stderr.read()
     summary = json.loads((tmp_path / "b" / "summary.json").read_text())
@@ -170,15 +211,27 @@ def test_two_hosts_over_a_veth(tmp_path, two_hosts):
     for role in ("lkv", "lcv"):
         for f in ("x", "y", "vx", "vy"):
             assert summary["final"][role][f] == pytest.approx(direct["final"][role][f], abs=1e-9)
-    assert not node_processes()
+    odom = bag_odometry(tmp_path / "b")
+    assert sorted(odom["lkv"]) == sorted(odom["lcv"]) == list(range(direct["steps"]))
+    worst = assert_odometry_is_the_trace(odom, direct, tol=1e-12)  # measured: about 2e-15
+    clock = json.loads((tmp_path / "b" / "clock_stats.json").read_text())
+    print(f"two hosts, {'lossy' if lossy else 'clean'} link: {clock['steps']} steps in {clock['wall_s']:.2f} s "
+          f"({clock['steps_per_s']:.1f} steps/s; whole test run {wall:.1f} s); largest difference to the core "
+          f"{worst:.1e}; link {link}")
+    if lossy:  # the link really lost packets in both directions
+        assert all(c["packets"] > 100 and c["dropped"] > 0 for c in link.values()), link
+    # every process of the run was in the namespaces: none is left there (a check of this test's own processes,
+    # unlike node_processes(), which would see other runs on the machine)
+    for ns in (host_a, host_b):
+        left = _sh("ip", "netns", "pids", ns).stdout.split()
+        assert not left, _sh("ps", "-ww", "-o", "pid,args", "-p", ",".join(left)).stdout
 
 
-@pytest.mark.parametrize("node, sig", [("scenario_supervisor", signal.SIGTERM), ("scenario_supervisor", signal.SIGKILL),
-                                       ("sim_clock", signal.SIGKILL), ("sim_clock", signal.SIGTERM)])
+@pytest.mark.parametrize("node, sig", [("scenario_supervisor", signal.SIGTERM), ("sim_clock", signal.SIGTERM)])
 def test_a_dying_supervisor_or_clock_is_a_fault_not_a_success(tmp_path, node, sig):
-    """SIGTERM or SIGKILL to scenario_supervisor or sim_clock mid-run: the script ends with exit status 20
-    and a summary.json naming that node, and every other process stopped (before: exit 0 and no summary
-    for the supervisor, a launcher waiting forever for the clock)."""
+    """SIGTERM (a clean exit, code 0) to scenario_supervisor or sim_clock mid-run: the script ends with exit
+    status 20 and a summary.json naming that node, and every other process stopped (before: exit 0 and no
+    summary for the supervisor, a launcher waiting forever for the clock).  SIGKILL: tests/test_faults.py."""
     env = ros_env()
     out = tmp_path / "run"
     p = subprocess.Popen(["bash", str(SCRIPT), "--seed", "1", "--duration", "600", "--realtime", "0.2", "--no-rrd",
@@ -196,7 +249,7 @@ def test_a_dying_supervisor_or_clock_is_a_fault_not_a_success(tmp_path, node, si
     err = p.stderr.read()
     assert rc == 20, err
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["end_reason"] == "fault" and summary["node"] == node, summary
+    assert summary["end_reason"] == "fault" and summary["node"] == f"/{node}", summary
     assert f"exit {0 if sig == signal.SIGTERM else 128 + sig}" in summary["fault"] and node in err
     assert not node_processes()
 

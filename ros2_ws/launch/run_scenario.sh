@@ -41,7 +41,8 @@ options:
   --vehicle-model M        point_mass (default), ks or st
   --human-vehicle-model M  the model of a vehicle a person drives: ks (default: a steered car), st or point_mass
   --realtime [SPEED]       pace the clock to the wall clock (default lockstep; with a human driver, 1.0)
-  --network                discover peers on the network (sets ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET)
+  --network                discover peers on the network (sets ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET) and use
+                           config/fastdds_network.xml (reliable samples resent after 50 ms, for lossy links)
   --start-delay S          hold step 0 for S wall seconds so observers are discovered (default 2)
   --only GROUPS            start only some of: lkv (its dynamics and driver), lcv, core (clock and
                            supervisor), comma-separated; e.g. one host runs --only lkv, the other --only core,lcv
@@ -73,7 +74,7 @@ while [ $# -gt 0 ]; do
     --vehicle-model) MODEL="$2"; shift 2 ;;
     --human-vehicle-model) HUMAN_MODEL="$2"; shift 2 ;;
     --realtime) MODE=realtime; if [[ "${2:-}" =~ ^[0-9.]+$ ]]; then SPEED="$2"; shift; fi; shift ;;
-    --network) export ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET; shift ;;
+    --network) export ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET; NETWORK=1; shift ;;
     --only) ONLY="$2"; shift 2 ;;
     --start-delay) START_DELAY="$2"; shift 2 ;;
     --no-record) RECORD=0; shift ;;
@@ -125,6 +126,9 @@ export RCUTILS_COLORIZED_OUTPUT=0
 HERE="$(cd "$(dirname "$0")" && pwd)"
 REPO="$(cd "$HERE/../.." && pwd)"
 PARAMS="${PARAMS_FILE:-$HERE/../src/lane_change_sim/config/lane_change_sim.yaml}"
+if [ "${NETWORK:-0}" = 1 ]; then  # a lost reliable sample is resent after a heartbeat: every 50 ms, not 3 s
+  export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$HERE/../src/lane_change_sim/config/fastdds_network.xml}"
+fi
 exe() {  # the command that runs executable $1
   if command -v ros2 >/dev/null 2>&1 && ros2 pkg prefix lane_change_sim >/dev/null 2>&1; then
     echo "ros2 run lane_change_sim $1"
