@@ -286,13 +286,21 @@ def test_keyboard_refuses_a_background_process_group(tmp_path):
         assert "Traceback" not in err
     finally:
         tm.close()
-    tm = Tmux(env, f"timeout --foreground 30 {exe} --ros-args -r __ns:=/lcv 2> {tmp_path}/err2; sleep 60")
+    tm = Tmux(env, f"timeout --foreground 30 {exe} --ros-args -r __ns:=/lcv 2> {tmp_path}/err2; echo $? > {tmp_path}/rc2; "
+                   "sleep 60")
     try:
         deadline = time.monotonic() + 30
         while "you drive the LCV" not in tm.screen() and time.monotonic() < deadline:
             time.sleep(0.2)
         assert "you drive the LCV" in tm.screen(), (tmp_path / "err2").read_text()
-        tm.keys("q", 0.1)
+        # Ctrl-C ends it, cleanly, although the terminal and timeout both send SIGINT (a closed terminal only
+        # makes it fall back)
+        tm.tmux("send-keys", "-t", "drive", "C-c")
+        deadline = time.monotonic() + 20
+        while not (tmp_path / "rc2").exists() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert (tmp_path / "rc2").read_text().strip() == "0"
+        assert "Traceback" not in (tmp_path / "err2").read_text()
     finally:
         tm.close()
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import sys
 import time
 from typing import Any, Callable
@@ -260,28 +261,36 @@ def executor():
 
 
 def run(make: Callable[[], Node], argv: list[str] | None = None) -> int:
-    """rclpy main: spin until Ctrl-C, SIGTERM or the node asks to stop; returns the node's exit code."""
+    """rclpy main: spin until Ctrl-C, SIGTERM or the node asks to stop; returns the node's exit code.
+
+    SIGINT and SIGTERM only ask the loop to stop (rclpy's own handlers raise wherever the signal lands, and
+    a second one, as a terminal and ``timeout`` both send on Ctrl-C, then escaped as a traceback)."""
+    from rclpy.signals import SignalHandlerOptions
+
     try:
-        rclpy.init(args=argv if argv is not None else sys.argv)
+        rclpy.init(args=argv if argv is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # malformed --ros-args
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_CODES["error"]
+    stop: list[int] = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, _frame: stop.append(signum))
     code = 0
     node = None
     try:
         node = make()
         ex = executor()
         ex.add_node(node)
-        while rclpy.ok() and getattr(node, "exit_code", None) is None:
+        while not stop and rclpy.ok() and getattr(node, "exit_code", None) is None:
             ex.spin_once(timeout_sec=0.1)
         code = getattr(node, "exit_code", None) or 0
         linger = time.monotonic() + 0.3  # let the last messages (the final status) reach their readers
-        while rclpy.ok() and time.monotonic() < linger:
+        while not stop and rclpy.ok() and time.monotonic() < linger:
             ex.spin_once(timeout_sec=0.05)
     except StartupError as exc:
         print(f"error: {exc}", file=sys.stderr)
         code = EXIT_CODES["error"]
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except ExternalShutdownException:
         code = getattr(node, "exit_code", None) or 0
     finally:
         if node is not None:

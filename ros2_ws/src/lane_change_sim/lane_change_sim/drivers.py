@@ -64,6 +64,7 @@ class DriverNode(Node):
         # what this driver perceives of its opponent (the tracker's estimate under noisy sensing), for the
         # recorder and the viewer; nothing waits for it
         self.perceived_pub = self.create_publisher(Odometry, "perceived", RELIABLE)
+        self.perceived: tuple[int, Odometry] | None = None  # the last one, with its step
         self.create_subscription(String, "/run/initial_conditions", self._on_initial, LATCHED)
         for r in ROLES:
             self.create_subscription(Odometry, f"/{r}/odom", lambda m, r=r: self._on_odom(r, m), RELIABLE)
@@ -89,8 +90,10 @@ class DriverNode(Node):
     def _step(self, k: int) -> None:
         if self.initial is None:
             return
-        if k in self.sent:  # a repeated state: repeat the answer
+        if k in self.sent:  # a repeated state: repeat the answer (and what it perceived, for late observers)
             self.pub.publish(accel_msg(self.sent[k].ax, self.sent[k].ay, k, self.dt_ns))
+            if self.perceived is not None and self.perceived[0] == k:
+                self.perceived_pub.publish(self.perceived[1])
             return
         if self.sent and k != max(self.sent) + 1:
             return
@@ -103,7 +106,8 @@ class DriverNode(Node):
         self.sent[k] = self.cmd
         self.pub.publish(accel_msg(self.cmd.ax, self.cmd.ay, k, self.dt_ns))
         if k % self.every == 0:
-            self.perceived_pub.publish(perceived_odometry(other, self.sensor.covariance(), k, self.dt_ns, self.other))
+            self.perceived = (k, perceived_odometry(other, self.sensor.covariance(), k, self.dt_ns, self.other))
+            self.perceived_pub.publish(self.perceived[1])
         for r in ROLES:  # keep memory flat over long runs
             self.states[r].pop(k - 2, None)
         self.sent.pop(k - 5, None)
