@@ -134,7 +134,8 @@ def test_killed_recorder_leaves_a_readable_bag(tmp_path):
     meta = bag / "metadata.yaml"
     deadline = time.monotonic() + 60
     flushed = 0
-    while flushed < 40 and time.monotonic() < deadline:  # wait for a few flushes (1 s of simulated time each)
+    moving = bag / "logs" / ".moving"  # the clock's mark that step 0 is over: the kill is mid-run
+    while (flushed < 40 or not moving.exists()) and time.monotonic() < deadline:  # a few flushes (1 s simulated each)
         time.sleep(0.2)
         try:
             flushed = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]["message_count"]

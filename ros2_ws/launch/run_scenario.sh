@@ -16,6 +16,9 @@
 # ROS_DOMAIN_ID is taken from the environment; unset, the run picks one of its own (100-199) and says so.
 set -u
 
+# the whole script is one function, read before it runs: editing the file cannot change a run under way
+main() {
+
 usage() {
   sed -n '2,12p' "$0" | sed 's/^# \{0,1\}//'
   cat <<'EOF'
@@ -248,6 +251,11 @@ if want core; then
     -p "t_max:=$DURATION" -p "decision_dt:=$DECISION_DT" -p "vehicle_model:=$MODEL" -p "out:=$OUT" \
     -p "lkv_model:=$LKV${LKV_POLICY:+:$LKV_POLICY}" -p "lcv_model:=$LCV${LCV_POLICY:+:$LCV_POLICY}"
 fi
+if [ "$ONLY" != all ]; then  # say what this host waits for, and how long (sim_clock's startup_timeout_s)
+  others=""; for g in core lkv lcv; do want "$g" || others="${others:+$others, }$g"; done
+  echo "run_scenario.sh: --only $ONLY: $others must run on another host, on ROS_DOMAIN_ID=$ROS_DOMAIN_ID$(want core &&
+    echo "; the run ends as a fault if they have not answered within 60 s" || echo "; nodes here give up after 120 s without a clock")" >&2
+fi
 for role in lkv lcv; do
   want "$role" || continue
   kind=$LKV; policy=$LKV_POLICY
@@ -378,3 +386,5 @@ if [ -f "$OUT/summary.json" ]; then
   echo "run_scenario.sh: $(python3 -c "import json,sys; s=json.load(open(sys.argv[1])); print(f\"{s['end_reason']} after {s.get('duration', 0):.2f} s (seed {s['seed']})\")" "$OUT/summary.json"); wrote $OUT/summary.json"
 fi
 exit "$status"
+}
+main "$@"

@@ -20,7 +20,15 @@ from std_msgs.msg import String
 from visualization_msgs.msg import Marker, MarkerArray
 
 from sim_bridge.core.drivers import Command
-from sim_bridge.core.scenario import CONDITIONS, InitialConditions, ScenarioConfig, Trace, initial_conditions, summarize
+from sim_bridge.core.scenario import (
+    CONDITIONS,
+    InitialConditions,
+    ScenarioConfig,
+    Trace,
+    check_steps,
+    initial_conditions,
+    summarize,
+)
 from sim_bridge.core.vehicle import LENGTH, WIDTH
 
 from .common import (
@@ -28,6 +36,7 @@ from .common import (
     LATCHED,
     RELIABLE,
     ROLES,
+    StartupError,
     declare,
     dt_to_ns,
     from_odometry,
@@ -49,7 +58,12 @@ class ScenarioSupervisor(Node):
         condition = declare(self, "condition", "nominal", "nominal or harsh (near-collision start, noisy sensing)",
                             choices=CONDITIONS)
         dt = declare(self, "dt", 0.05, "simulation step, s", 0.01, 0.05)
-        self.cfg = ScenarioConfig(dt=dt, decision_dt=declare(self, "decision_dt", 0.1, "decision period, s", 0.01, 1.0),
+        decision_dt = declare(self, "decision_dt", 0.1, "decision period, s (a multiple of dt)", 0.01, 1.0)
+        try:
+            check_steps(dt, decision_dt, ("parameter 'dt'", "parameter 'decision_dt'"))
+        except ValueError as exc:
+            raise StartupError(f"{self.get_fully_qualified_name()}: {exc}") from None
+        self.cfg = ScenarioConfig(dt=dt, decision_dt=decision_dt,
                                   t_max=declare(self, "t_max", 20.0, "time limit, s", 0.1, 3600.0),
                                   lane_width=declare(self, "lane_width", 3.5, "lane width, m", 2.5, 5.0),
                                   shoulder=declare(self, "shoulder", 1.0, "shoulder beyond each outer lane, m (a "
