@@ -21,6 +21,7 @@ TOOLS = Path(sys.executable).parent / "policy-tools"
     (["--seed", "--out", "x"], "--seed needs a value"),
     (["--seed", "-3"], "--seed must be a non-negative integer, got '-3'"),
     (["--only", "foo"], "--only takes core, lkv, lcv (comma-separated) or all, got 'foo'"),
+    (["--only", ","], "--only takes core, lkv, lcv (comma-separated) or all, got ','"),
     (["--lkv", "idm", "--lkv-policy", "aggressive"], "--lkv-policy is for an SDP LKV, but --lkv is idm"),
     (["--lcv", "gt", "--lcv-policy", "x.npz"], "--lcv-policy is for an SDP LCV, but --lcv is gt"),
     (["--lkv", "gt"], "--lkv must be sdp, idm or human, got 'gt'"),

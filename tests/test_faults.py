@@ -309,3 +309,16 @@ def test_two_runs_started_together_on_one_domain_never_mix(tmp_path):
             assert summary["steps"] == direct["steps"] and summary["final"]["lcv"]["x"] == pytest.approx(
                 direct["final"]["lcv"]["x"], abs=1e-9), (seed, rc, err)
     assert not run_processes(env["ROS_DOMAIN_ID"])
+
+
+def test_a_crash_on_a_host_without_the_core_is_that_hosts_fault(tmp_path):
+    """`--only lkv` (no clock or supervisor here): a local node that crashes makes this host's script exit 20
+    and say which node, instead of 0 once its nodes are gone."""
+    env = ros_env()
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(INJECT), env.get("PYTHONPATH", "")]))
+    env["LCS_CRASH_AT_START"] = "vehicle_dynamics:/lkv"
+    r = subprocess.run(["bash", str(SCRIPT), "--only", "lkv", "--no-rrd", "--out", str(tmp_path / "a")], env=env,
+                       capture_output=True, text=True, timeout=180)
+    assert r.returncode == 20, r.stderr
+    assert "/lkv/vehicle_dynamics stopped (exit 1: crashed)" in r.stderr and "stopping this host" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not run_processes(env["ROS_DOMAIN_ID"])

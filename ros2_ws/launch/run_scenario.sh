@@ -93,6 +93,7 @@ case "$LKV" in sdp|idm|human) ;; *) echo "run_scenario.sh: --lkv must be sdp, id
 case "$LCV" in sdp|gt|human) ;; *) echo "run_scenario.sh: --lcv must be sdp, gt or human, got '$LCV'" >&2; exit 64 ;; esac
 case "$HUMAN_MODEL" in point_mass|ks|st) ;; *) echo "run_scenario.sh: --human-vehicle-model must be point_mass, ks or st, got '$HUMAN_MODEL'" >&2; exit 64 ;; esac
 [[ "$SEED" =~ ^[0-9]+$ ]] || { echo "run_scenario.sh: --seed must be a non-negative integer, got '$SEED'" >&2; exit 64; }
+[ -n "${ONLY//,/}" ] || { echo "run_scenario.sh: --only takes core, lkv, lcv (comma-separated) or all, got '$ONLY'" >&2; exit 64; }
 for part in ${ONLY//,/ }; do
   case "$part" in all|core|lkv|lcv) ;; *) echo "run_scenario.sh: --only takes core, lkv, lcv (comma-separated) or all, got '$part'" >&2; exit 64 ;; esac
 done
@@ -134,7 +135,8 @@ if [ "${NETWORK:-0}" = 1 ]; then  # a lost reliable sample is resent after a hea
 fi
 exe() {  # the command that runs executable $1
   if command -v ros2 >/dev/null 2>&1 && ros2 pkg prefix lane_change_sim >/dev/null 2>&1; then
-    echo "ros2 run lane_change_sim $1"
+    # what `ros2 run lane_change_sim $1` runs, started directly: signals and exit statuses are then the node's own
+    echo "$(ros2 pkg prefix lane_change_sim)/lib/lane_change_sim/$1"
   elif command -v "$1" >/dev/null 2>&1; then
     command -v "$1"
   elif [ -x "$REPO/.venv/bin/$1" ]; then
@@ -214,6 +216,7 @@ for role in ${HUMAN//,/ }; do  # a person drives a vehicle of this host from the
     echo "run_scenario.sh: --input keyboard needs a terminal (or use --input joystick)" >&2; exit 64
   fi
 done
+rm -f "$OUT/logs/.domain_checked" "$OUT/logs/.moving" "$OUT/logs/clock_fault.json"  # a reused --out: no stale marks
 if want core; then  # the clock first: it makes sure no other run uses this ROS domain before anything else starts
   AWAIT=""
   [ $RECORD = 1 ] && AWAIT=mcap_recorder
@@ -262,8 +265,8 @@ for role in lkv lcv; do
   [ $role = lcv ] && { kind=$LCV; policy=$LCV_POLICY; }
   vmodel=$MODEL
   [ "$kind" = human ] && vmodel=$HUMAN_MODEL
-  watchdog=0.0  # real time moves on without a late command: the vehicle then drives itself safely
-  [ "$MODE" = realtime ] && watchdog=0.5
+  watchdog=0.0  # the clock does not wait for a person's commands: a late one, the vehicle drives itself safely
+  [ "$kind" = human ] && watchdog=0.5
   start "$role-vehicle_dynamics" vehicle_dynamics -r "__ns:=/$role" "${COMMON[@]}" -p "vehicle_model:=$vmodel" \
     -p "cmd_timeout_s:=$watchdog"
   if [ "$kind" = human ]; then
@@ -316,11 +319,17 @@ while [ -z "$status" ]; do
     fi
     if [ "$name" = sim_clock ]; then  # 20: a participant stopped answering; else the clock itself stopped
       sup=""; for j in "${!NAMES[@]}"; do [ "${NAMES[$j]}" = scenario_supervisor ] && sup=${PIDS[$j]}; done
-      for _ in $(seq 1 30); do { [ -z "$sup" ] || ! kill -0 "$sup" 2>/dev/null; } && break; sleep 0.1; done  # let it write
       if [ $rc = 20 ]; then  # the clock named who stopped answering; the supervisor reports it, unless it is the one
-        [ -f "$OUT/summary.json" ] || fault_summary "$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['node'])" \
-          "$OUT/logs/clock_fault.json")" "$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['fault'])" \
-          "$OUT/logs/clock_fault.json")"
+        for _ in $(seq 1 30); do { [ -z "$sup" ] || ! kill -0 "$sup" 2>/dev/null; } && break; sleep 0.1; done  # let it write
+        if [ ! -f "$OUT/summary.json" ]; then
+          mapfile -t cf < <(python3 -c "import json, sys
+try:
+    f = json.load(open(sys.argv[1]))
+    print(f['node']); print(f['fault'])
+except (OSError, ValueError, KeyError):
+    print('/sim_clock'); print('/sim_clock ended the run as a fault without saying why (no clock_fault.json)')" "$OUT/logs/clock_fault.json")
+          fault_summary "${cf[0]}" "${cf[1]}"
+        fi
         status=20; break
       fi
       if [ -n "$sup" ] && kill -0 "$sup" 2>/dev/null; then  # the run is not over: nothing drives it any more
@@ -329,13 +338,18 @@ while [ -z "$status" ]; do
       fi
       continue
     fi
-    if [ $rc != 0 ] && [ $rc != 20 ] && want core; then  # killed or crashed mid-run (0, 20: it saw the run end)
-      fault_summary "$(ros_name "$name")" "$(ros_name "$name") stopped before the run ended ($(exit_text $rc)) $(last_error "$name")"
+    if [ $rc != 0 ] && [ $rc != 20 ]; then  # killed or crashed mid-run (0, 20: it saw the run end or the clock stop)
+      if want core; then
+        fault_summary "$(ros_name "$name")" "$(ros_name "$name") stopped before the run ended ($(exit_text $rc)) $(last_error "$name")"
+        status=20; break
+      fi
+      echo "run_scenario.sh: $(ros_name "$name") stopped ($(exit_text $rc)) $(last_error "$name"); stopping this host's" \
+        "nodes (the core host's clock ends the run)" >&2
       status=20; break
     fi
   done
-  if ! want core && [ -z "$status" ]; then
-    running=0; for pid in "${PIDS[@]}"; do [ "$pid" != 0 ] && kill -0 "$pid" 2>/dev/null && running=1; done
+  if ! want core && [ -z "$status" ]; then  # no judge here: the run is over for this host once its nodes are
+    running=0; for i in "${!PIDS[@]}"; do [ "${PIDS[$i]}" != 0 ] && kill -0 "${PIDS[$i]}" 2>/dev/null && running=1; done
     [ $running = 0 ] && status=0
   fi
 done
@@ -366,11 +380,11 @@ done
 PIDS=($(for p in "${PIDS[@]}"; do [ "$p" != 0 ] && echo "$p"; done))
 stop_all
 if [ -n "$rec_rc" ]; then
-  if [ "$rec_rc" != 0 ] && [ "$rec_rc" != 20 ] && [ "$rec_rc" != 143 ]; then  # killed or crashed: complete the bag from what it flushed
+  if [ "$rec_rc" != 0 ] && [ "$rec_rc" != 20 ] && ls "$OUT"/*.mcap >/dev/null 2>&1; then  # killed or crashed: complete the bag
     echo "run_scenario.sh: the recorder did not close the bag ($rec_rc); reindexing $OUT" >&2
     $(exe bag_tools) reindex "$OUT" >&2
   fi
-  if [ $RRD = 1 ]; then $(exe bag_tools) to-rrd "$OUT" -o "$OUT/run.rrd" >"$OUT/logs/to-rrd.log" 2>&1 ||
+  if [ $RRD = 1 ] && ls "$OUT"/*.mcap >/dev/null 2>&1; then $(exe bag_tools) to-rrd "$OUT" -o "$OUT/run.rrd" >"$OUT/logs/to-rrd.log" 2>&1 ||
     echo "run_scenario.sh: could not write $OUT/run.rrd (see $OUT/logs/to-rrd.log)" >&2; fi
 fi
 if [ ${#OBSERVER_FAULTS[@]} -gt 0 ] && [ -f "$OUT/summary.json" ]; then  # the run's result stands; its record does not

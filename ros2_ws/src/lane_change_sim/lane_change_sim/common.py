@@ -65,6 +65,11 @@ def refuse_a_second_run(node: Node, topic: str, what: str, wait_s: float = 1.5) 
                            f"another ROS_DOMAIN_ID (or stop the other run)")
 
 
+def publisher_nodes(node: Node, topic: str) -> list[str]:
+    """The fully qualified names of the nodes publishing ``topic`` (from the DDS graph)."""
+    return sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in node.get_publishers_info_by_topic(topic)})
+
+
 def dt_to_ns(dt: float) -> int:
     return round(dt * 1e9)
 

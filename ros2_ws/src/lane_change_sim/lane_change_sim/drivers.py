@@ -16,7 +16,7 @@ from rclpy.node import Node
 from std_msgs.msg import String
 
 from sim_bridge.core.drivers import Command, GtDriver, GtParams, IdmDriver, IdmParams, Observation, SdpDriver
-from sim_bridge.core.scenario import ScenarioConfig, Sensor
+from sim_bridge.core.scenario import ScenarioConfig, Sensor, check_steps
 
 from .common import (
     LATCHED,
@@ -43,10 +43,11 @@ class DriverNode(Node):
         self.role = declare(self, "role", ns if ns in ROLES else "lkv", "which vehicle this driver drives", choices=ROLES)
         self.dt = declare(self, "dt", 0.05, "simulation step, s", 0.01, 0.05)
         self.decision_dt = declare(self, "decision_dt", 0.1, "decision period, s (a multiple of dt)", 0.01, 1.0)
+        try:
+            check_steps(self.dt, self.decision_dt, ("parameter 'dt'", "parameter 'decision_dt'"))
+        except ValueError as exc:
+            raise StartupError(f"{self.get_fully_qualified_name()}: {exc}") from None
         self.every = round(self.decision_dt / self.dt)
-        if abs(self.every * self.dt - self.decision_dt) > 1e-9 or self.every < 1:
-            raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'decision_dt' ({self.decision_dt}) "
-                               f"is not a multiple of 'dt' ({self.dt})")
         self.dt_ns = dt_to_ns(self.dt)
         self.info: dict = {"kind": self.kind, "role": self.role, "decision_dt": self.decision_dt, "dt": self.dt}
         self.driver = self.make_driver()

@@ -34,6 +34,7 @@ from .common import (
     ROLES,
     declare,
     dt_to_ns,
+    publisher_nodes,
     refuse_a_second_run,
     run,
     stamp,
@@ -132,8 +133,7 @@ class SimClock(Node):
             self.all_answered = True
             self.started = max(self.started, time.monotonic())
             for t in self.topics:
-                infos = self.get_publishers_info_by_topic("/" + t)
-                names = sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in infos})
+                names = publisher_nodes(self, "/" + t)
                 if names:
                     self.owner_names[t] = ",".join(names)
         if self.k == 0 and (self.awaited or time.monotonic() - self.started < self.hold_start):
@@ -197,11 +197,11 @@ class SimClock(Node):
         """Mid-run, each of the run's topics has one publisher: a second one is another run's node on this
         domain (the standard messages carry no run id to tell them apart), so the run ends rather than mix."""
         for t in ["clock"] + self.topics:
-            infos = self.get_publishers_info_by_topic("/" + t)
-            if len(infos) > 1:
-                names = sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in infos})
+            n = self.count_publishers("/" + t)
+            if n > 1:
+                names = publisher_nodes(self, "/" + t)
                 domain = os.environ.get("ROS_DOMAIN_ID", "0")
-                self._fault(f"{len(infos)} publishers on /{t} ({', '.join(names)}) at t = {self.k * self.dt:.2f} s: "
+                self._fault(f"{n} publishers on /{t} ({', '.join(names)}) at t = {self.k * self.dt:.2f} s: "
                             f"another run's nodes joined ROS_DOMAIN_ID={domain}, and their messages would mix with "
                             "this run's; give each run its own ROS_DOMAIN_ID", [f"another run on ROS_DOMAIN_ID={domain}"],
                             {"topic": "/" + t})

@@ -36,6 +36,7 @@ from .common import (
     accel_msg,
     declare,
     dt_to_ns,
+    publisher_nodes,
     run,
     status_msg,
     step_of,
@@ -72,6 +73,7 @@ class VehicleDynamics(Node):
         self.create_subscription(AccelStamped, "cmd", self._on_cmd, RELIABLE)
         self.status_pub = self.create_publisher(DiagnosticArray, "driver_status", RELIABLE)
         self.other_k, self.other_at = -1, 0.0  # the other vehicle's latest state: the driver needs both
+        self.last_check = time.monotonic()
         if self.cmd_timeout > 0:
             other = "lcv" if self.role == "lkv" else "lkv"
             self.create_subscription(Odometry, f"/{other}/odom", self._on_other_odom, RELIABLE)
@@ -133,15 +135,17 @@ class VehicleDynamics(Node):
     def _watchdog(self) -> None:
         """Drive on the fallback when the step's command is late (after step 0: drivers may still be loading).
         The wait counts from when the driver could answer: once both vehicles' states of the step are out."""
+        now = time.monotonic()
+        if now - self.last_check > 1.0:  # this node itself was stopped or starved: queued commands come first
+            self.published_at = max(self.published_at, now)
+        self.last_check = now
         if self.model is None or self.k == 0 or self.published != self.k or self.other_k < self.k:
             return
-        waited = time.monotonic() - max(self.published_at, self.other_at if self.other_k == self.k else 0.0)
+        waited = now - max(self.published_at, self.other_at if self.other_k == self.k else 0.0)
         if waited < (min(self.cmd_timeout, 0.05) if self.fallback else self.cmd_timeout):
             return
         if not self.fallback:
-            drivers = sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}"
-                              for i in self.get_publishers_info_by_topic(f"/{self.role}/cmd")})
-            who = ", ".join(drivers) or f"the {self.role.upper()}'s driver"
+            who = ", ".join(publisher_nodes(self, f"/{self.role}/cmd")) or f"the {self.role.upper()}'s driver"
             self.fallback = (f"no command from {who} for {waited:.1f} s (cmd_timeout_s {self.cmd_timeout:g}): "
                              "braking gently and holding the lane")
             self.fallback_ax = self.model.state.ax
