@@ -10,8 +10,8 @@
 #
 # DIR (--out) becomes a rosbag2 bag folder (metadata.yaml and DIR_0.mcap, written by mcap_recorder)
 # holding also the run's summary.json, its Rerun recording run.rrd, clock_stats.json and logs/.
-# Nodes run as `ros2 run lane_change_sim <exe>` on a full ROS 2 install (after colcon build and
-# sourcing), else as the same executables from the project's pip install (PATH or ./.venv/bin).
+# Nodes run as the executables `ros2 run lane_change_sim <exe>` runs on a full ROS 2 install (after colcon build
+# and sourcing; started directly), else as the same executables from the pip install (PATH or ./.venv/bin).
 # Discovery stays on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) unless --network is given;
 # ROS_DOMAIN_ID is taken from the environment; unset, the run picks one of its own (100-199) and says so.
 set -u
@@ -319,8 +319,10 @@ while [ -z "$status" ]; do
     fi
     if [ "$name" = sim_clock ]; then  # 20: a participant stopped answering; else the clock itself stopped
       sup=""; for j in "${!NAMES[@]}"; do [ "${NAMES[$j]}" = scenario_supervisor ] && sup=${PIDS[$j]}; done
+      if [[ " 0 10 11 12 20 " == *" $rc "* ]]; then  # the run's end (or a fault the clock found): let the supervisor write
+        for _ in $(seq 1 30); do { [ -z "$sup" ] || ! kill -0 "$sup" 2>/dev/null; } && break; sleep 0.1; done
+      fi
       if [ $rc = 20 ]; then  # the clock named who stopped answering; the supervisor reports it, unless it is the one
-        for _ in $(seq 1 30); do { [ -z "$sup" ] || ! kill -0 "$sup" 2>/dev/null; } && break; sleep 0.1; done  # let it write
         if [ ! -f "$OUT/summary.json" ]; then
           mapfile -t cf < <(python3 -c "import json, sys
 try:
