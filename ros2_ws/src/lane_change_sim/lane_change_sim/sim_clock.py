@@ -43,7 +43,8 @@ from .common import (
     step_of,
 )
 
-OWNERS = {"lkv/odom": "/lkv/vehicle_dynamics", "lcv/odom": "/lcv/vehicle_dynamics", "lkv/cmd": "the LKV's driver",
+OWNERS = {"lkv/odom": "/lkv/vehicle_dynamics", "lcv/odom": "/lcv/vehicle_dynamics", "lkv/accel": "/lkv/vehicle_dynamics",
+          "lcv/accel": "/lcv/vehicle_dynamics", "lkv/cmd": "the LKV's driver",
           "lcv/cmd": "the LCV's driver", "run/status": "/scenario_supervisor"}
 
 
@@ -70,6 +71,7 @@ class SimClock(Node):
         humans = {h.strip() for h in human.split(",") if h.strip()}
         self.topics = [f"{r}/odom" for r in ROLES] + [f"{r}/cmd" for r in ROLES if r not in humans] + ["run/status"]
         self.seen = {t: -1 for t in self.topics}
+        self.accel_seen = {r: -1 for r in ROLES}
         self.k = 0
         self.exit_code = None
         self.started = self.waiting_since = self.last_repeat = time.monotonic()
@@ -86,6 +88,8 @@ class SimClock(Node):
         for r in ROLES:
             self.create_subscription(Odometry, f"/{r}/odom", lambda m, t=f"{r}/odom": self._answer(t, m.header.stamp), RELIABLE)
             self.create_subscription(AccelStamped, f"/{r}/cmd", lambda m, t=f"{r}/cmd": self._answer(t, m.header.stamp), RELIABLE)
+            # not awaited (the supervisor's status implies it), but the supervisor waits for it: for the blame
+            self.create_subscription(AccelStamped, f"/{r}/accel", lambda m, r=r: self._on_accel(r, m), RELIABLE)
         self.create_subscription(DiagnosticArray, "/run/status", self._on_status, RELIABLE)
         self.awaited = {o.strip() for o in observers.split(",") if o.strip()}
         self.create_subscription(String, "/observers/ready", self._on_observer_ready, OBSERVERS)
@@ -108,6 +112,9 @@ class SimClock(Node):
             self.started = max(self.started, time.monotonic() - self.hold_start + 1.0)
             self._publish()
             self._publish()
+
+    def _on_accel(self, role: str, m: AccelStamped) -> None:
+        self.accel_seen[role] = max(self.accel_seen[role], step_of(m.header.stamp, self.dt_ns))
 
     def _answer(self, topic: str, t) -> None:
         if topic in self.seen:
@@ -132,7 +139,7 @@ class SimClock(Node):
             # this clock has checked the domain), so each of their subscribers gets the whole hold to match
             self.all_answered = True
             self.started = max(self.started, time.monotonic())
-            for t in self.topics:
+            for t in self.topics + [f"{r}/accel" for r in ROLES]:
                 names = publisher_nodes(self, "/" + t)
                 if names:
                     self.owner_names[t] = ",".join(names)
@@ -184,6 +191,8 @@ class SimClock(Node):
             # every answer of a step needs both vehicles' states: a vehicle that did not move holds up the
             # others, so it alone is named
             missing = [t for t in missing if t.endswith("/odom")] or missing
+            if "run/status" in missing:  # the supervisor judges a step once both vehicles' accelerations are in too
+                missing = [f"{r}/accel" for r in ROLES if self.accel_seen[r] < self.k] or missing
             nodes = [self.owner_names.get(t, OWNERS[t]) for t in missing] + [f"/{o}" for o in sorted(self.awaited)]
             names = ", ".join([f"{n} ({'/' + t})" for n, t in zip(nodes, missing)]
                               + [f"/{o} (/observers/ready)" for o in sorted(self.awaited)])
