@@ -30,41 +30,20 @@ def node_processes() -> list[str]:
     return [ln for ln in out.splitlines() if any(n in ln for n in names) and "--ros-args" in ln]
 
 
-class Listener:
-    """An independent rclpy subscriber: /clock and both vehicles' odometry (k -> x, y, vx, vy; stamps)."""
+class Spinning:
+    """A node of the test's own, in a context of its own, spun on a thread until ``close()``."""
 
-    def __init__(self, domain: int) -> None:
-        from nav_msgs.msg import Odometry
-        from rosgraph_msgs.msg import Clock
-
-        os.environ["ROS_DOMAIN_ID"] = str(domain)
-        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    def _start(self, name: str, domain: int) -> None:
         self.ctx = rclpy.context.Context()
-        rclpy.init(context=self.ctx)
-        self.node = rclpy.create_node("test_listener", context=self.ctx)
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        rclpy.init(context=self.ctx, domain_id=domain)
+        self.node = rclpy.create_node(name, context=self.ctx)
 
-        qos = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE)
-        self.clock: list[int] = []
-        self.odom: dict[str, dict[int, tuple[float, float, float, float]]] = {"lkv": {}, "lcv": {}}
-        self.stamps: dict[str, list[int]] = {"lkv": [], "lcv": []}
-        self.node.create_subscription(Clock, "/clock", lambda m: self.clock.append(m.clock.sec * 10**9 + m.clock.nanosec), qos)
-        for r in ("lkv", "lcv"):
-            self.node.create_subscription(Odometry, f"/{r}/odom", lambda m, r=r: self._odom(r, m), qos)
+    def _spin_in_background(self) -> None:
         self.ex = rclpy.executors.SingleThreadedExecutor(context=self.ctx)
         self.ex.add_node(self.node)
         self.stop = False
         self.thread = threading.Thread(target=self._spin, daemon=True)
         self.thread.start()
-
-    def _odom(self, role, m) -> None:
-        from lane_change_sim.common import from_odometry
-
-        ns = m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
-        self.stamps[role].append(ns)
-        k = round(ns / 50_000_000)
-        s = from_odometry(m)
-        self.odom[role][k] = (s.x, s.y, s.vx, s.vy)
 
     def _spin(self) -> None:
         while not self.stop:
@@ -76,6 +55,36 @@ class Listener:
         self.node.destroy_node()
         rclpy.shutdown(context=self.ctx)
 
+
+class Listener(Spinning):
+    """An independent rclpy subscriber: /clock and both vehicles' odometry (k -> x, y, vx, vy; stamps)."""
+
+    def __init__(self, domain: int) -> None:
+        from nav_msgs.msg import Odometry
+        from rosgraph_msgs.msg import Clock
+
+        os.environ["ROS_DOMAIN_ID"] = str(domain)
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+        self._start("test_listener", domain)
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+        qos = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE)
+        self.clock: list[int] = []
+        self.odom: dict[str, dict[int, tuple[float, float, float, float]]] = {"lkv": {}, "lcv": {}}
+        self.stamps: dict[str, list[int]] = {"lkv": [], "lcv": []}
+        self.node.create_subscription(Clock, "/clock", lambda m: self.clock.append(m.clock.sec * 10**9 + m.clock.nanosec), qos)
+        for r in ("lkv", "lcv"):
+            self.node.create_subscription(Odometry, f"/{r}/odom", lambda m, r=r: self._odom(r, m), qos)
+        self._spin_in_background()
+
+    def _odom(self, role, m) -> None:
+        from lane_change_sim.common import from_odometry
+
+        ns = m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+        self.stamps[role].append(ns)
+        k = round(ns / 50_000_000)
+        s = from_odometry(m)
+        self.odom[role][k] = (s.x, s.y, s.vx, s.vy)
 
 def run_script(args: list[str], env: dict[str, str], timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run(["bash", str(SCRIPT), *args], env=env, capture_output=True, text=True, timeout=timeout)

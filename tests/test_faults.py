@@ -19,9 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
-import rclpy
 from conftest import REPO
-from ros_helpers import SCRIPT, ros_env
+from ros_helpers import SCRIPT, Spinning, ros_env
 
 INJECT = Path(__file__).parent / "fault_injection"
 ARTIFACTS = REPO / "test-artifacts"
@@ -65,35 +64,19 @@ class Result:
     error: str = ""
 
 
-class ClockWatch:
+class ClockWatch(Spinning):
     """The latest /clock of one ROS domain, seen by a subscriber of the test's own (rclpy context per run)."""
 
     def __init__(self, domain: int) -> None:
         from rosgraph_msgs.msg import Clock
 
         self.t = -1.0
-        self.ctx = rclpy.context.Context()
-        rclpy.init(context=self.ctx, domain_id=domain)
-        self.node = rclpy.create_node("fault_matrix_watch", context=self.ctx)
+        self._start("fault_matrix_watch", domain)
         self.node.create_subscription(Clock, "/clock", self._on, 10)
-        self.ex = rclpy.executors.SingleThreadedExecutor(context=self.ctx)
-        self.ex.add_node(self.node)
-        self.stop = False
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
+        self._spin_in_background()
 
     def _on(self, m) -> None:
         self.t = max(self.t, m.clock.sec + m.clock.nanosec * 1e-9)
-
-    def _spin(self) -> None:
-        while not self.stop:
-            self.ex.spin_once(timeout_sec=0.05)
-
-    def close(self) -> None:
-        self.stop = True
-        self.thread.join()
-        self.node.destroy_node()
-        rclpy.shutdown(context=self.ctx)
 
 
 def run_processes(domain: str) -> list[tuple[int, str]]:
