@@ -5,17 +5,21 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
-export NUMBA_CACHE_DIR ?= $(CURDIR)/.cache/numba
-# solved default policies are cached here (policy_tools.defaults)
-export LANE_CHANGE_CACHE ?= $(CURDIR)/.cache/policies
+# Every node and command is a Python process: without bytecode each one compiles its modules again at start
+# (0.5 s instead of 0.2 s a node), so the venv is installed compiled and this project's __pycache__ is kept.
+unexport PYTHONDONTWRITEBYTECODE
+# Solved policies and compiled kernels go to one cache whichever way a node starts (policy_tools/cache.py):
+# $LANE_CHANGE_CACHE, else ~/.cache/lane_change_sim.
 
 .PHONY: venv demo test docker-test bench tpms check-tpms clean
 
 venv: $(STAMP)
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e ".[test,ros]"
+	@# uv installs the same packages as pip in a third of the time; pip where uv cannot be had
+	$(BIN)/pip install --quiet uv && $(BIN)/uv pip install --quiet --compile-bytecode --python $(BIN)/python \
+	  -e ".[test,ros]" || \
+	  { $(BIN)/pip install --quiet --upgrade pip && $(BIN)/pip install --quiet -e ".[test,ros]"; }
 	touch $(STAMP)
 
 demo: venv
@@ -39,4 +43,4 @@ tpms: venv
 	$(BIN)/policy-tools defaults --write
 
 clean:
-	rm -rf $(VENV) .cache .pytest_cache
+	rm -rf $(VENV) .pytest_cache

@@ -26,8 +26,9 @@ COPY docker/entrypoint.sh /entrypoint.sh
 
 # ---- pip: python:3.11-slim with ROS 2 Jazzy's rclpy and messages from PyPI --------------------------
 FROM ${PIP_BASE} AS pip
+# LANE_CHANGE_CACHE: the policies solved and the kernels compiled at build time, for any user of the image
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 LANE_CHANGE_CACHE=/var/cache/lane_change_sim \
-    NUMBA_CACHE_DIR=/var/cache/numba ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET
+    ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET
 # Debian packages unpinned on purpose: the base image is pinned by its tag, and pinned apt versions break
 # the build as soon as the archive moves on.
 # hadolint ignore=DL3008
@@ -48,7 +49,7 @@ COPY --from=source /src ./
 RUN --mount=type=secret,id=pip_ca \
     if [ -s /run/secrets/pip_ca ]; then export PIP_CERT=/run/secrets/pip_ca; fi \
     && pip install --no-cache-dir --no-deps -e . \
-    && python -c "from policy_tools.defaults import default_policy as p; p('lkv'); p('lcv')"
+    && policy-tools prepare --quiet
 ENTRYPOINT ["/entrypoint.sh"]
 CMD ["ros2_ws/launch/run_scenario.sh", "--help"]
 
@@ -56,8 +57,7 @@ CMD ["ros2_ws/launch/run_scenario.sh", "--help"]
 FROM ${ROS_BASE} AS ros
 SHELL ["/bin/bash", "-o", "pipefail", "-c"]
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_BREAK_SYSTEM_PACKAGES=1 \
-    LANE_CHANGE_CACHE=/var/cache/lane_change_sim NUMBA_CACHE_DIR=/var/cache/numba \
-    ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET
+    LANE_CHANGE_CACHE=/var/cache/lane_change_sim ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET
 # hadolint ignore=DL3008
 RUN apt-get update \
     && apt-get install -y --no-install-recommends python3-pip tmux iproute2 \
@@ -76,7 +76,7 @@ COPY --from=source /src ./
 RUN --mount=type=secret,id=pip_ca \
     if [ -s /run/secrets/pip_ca ]; then export PIP_CERT=/run/secrets/pip_ca; fi \
     && pip install --no-cache-dir --ignore-installed --no-deps -e . \
-    && python3 -c "from policy_tools.defaults import default_policy as p; p('lkv'); p('lcv')"
+    && policy-tools prepare --quiet
 WORKDIR /opt/lane_change_sim/ros2_ws
 RUN . /opt/ros/jazzy/setup.bash && colcon build --event-handlers console_direct-
 WORKDIR /opt/lane_change_sim

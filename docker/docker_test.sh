@@ -2,8 +2,9 @@
 # make docker-test: build the pip image and run it for real, on a private Docker engine of this script's own.
 #
 #  1. installs what is missing (Debian: docker.io, docker-compose, debootstrap) and starts a private dockerd
-#     (vfs storage, no iptables, no default bridge, its own data root, exec root and socket); where no engine
-#     can start it prints "docker-test: SKIP: <reason>" and exits 0;
+#     (overlay2 storage where the kernel mounts overlayfs on the data root, else vfs; no iptables, no default
+#     bridge, its own data root, exec root and socket); where no engine can start it prints
+#     "docker-test: SKIP: <reason>" and exits 0;
 #  2. makes the local base image once (debootstrap of Debian bookworm with Python 3.11 from the machine's
 #     apt mirror, docker import; cached in $LCS_DOCKER_CACHE and in the engine's data root);
 #  3. builds docker/Dockerfile's pip target on it (--network host; the machine's CA bundle for pip, where
@@ -20,6 +21,7 @@
 #   LCS_DOCKER_STATE (/var/lib/lane-change-sim-docker: the engine's data root, kept between runs)
 #   LCS_DOCKER_CACHE (/var/cache/lane-change-sim-docker: the base image's tarball)
 #   LCS_DOCKER_START_TIMEOUT (60 s)  LCS_SUBNET (198.51.100.192/27)  LCS_KEEP_BAGS (0)
+#   LCS_DOCKER_STORAGE (overlay2 where it works, else vfs: vfs copies the whole image for every container)
 set -euo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$REPO"
@@ -37,7 +39,6 @@ IMAGE=lane-change-sim:pip-test
 RUN_ID="lcs-test-$$"
 DOMAIN="${ROS_DOMAIN_ID:-$(( 100 + RANDOM % 100 ))}"
 PY="$REPO/.venv/bin/python"
-export LANE_CHANGE_CACHE="${LANE_CHANGE_CACHE:-$REPO/.cache/policies}" NUMBA_CACHE_DIR="${NUMBA_CACHE_DIR:-$REPO/.cache/numba}"
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID="$DOMAIN"
 
 # ---- cleanup: always ---------------------------------------------------------------------------------
@@ -132,6 +133,20 @@ else
   say "$STATE is in use by another run (or not writable): this run uses an engine data root of its own (cold)"
 fi
 echo '{}' >"$RUN_DIR/daemon.json"  # not the machine's /etc/docker/daemon.json
+overlay_works() {  # can this kernel mount overlayfs with its layers on the data root's file system?
+  local d ok=1
+  d=$(mktemp -d "$DATA/.overlay-probe.XXXXXX" 2>/dev/null) || return 1
+  mkdir -p "$d/l" "$d/u" "$d/w" "$d/m"
+  if mount -t overlay overlay -o "lowerdir=$d/l,upperdir=$d/u,workdir=$d/w" "$d/m" 2>/dev/null; then
+    touch "$d/m/f" 2>/dev/null && [ -e "$d/u/f" ] && ok=0
+    umount "$d/m" 2>/dev/null
+  fi
+  rm -rf "$d"
+  return $ok
+}
+# overlay2 shares the image's layers between containers; vfs (the fallback) copies the whole image (1.9 GB) for
+# each one, which made creating compose's three containers outlast the client's 60 s on a busy machine
+STORAGE="${LCS_DOCKER_STORAGE:-$(overlay_works && echo overlay2 || echo vfs)}"
 export DOCKER_CONFIG="$RUN_DIR/client" DOCKER_BUILDKIT=1
 mkdir -p "$DOCKER_CONFIG"
 ATTEMPT=0; WHY=""
@@ -139,7 +154,7 @@ start_engine() {  # a dockerd on $DATA; 0 once it answers, else 1 with the reaso
   ATTEMPT=$(( ATTEMPT + 1 ))
   local ex="$RUN_DIR/exec$ATTEMPT" log="$RUN_DIR/dockerd$ATTEMPT.log" deadline last drc
   export DOCKER_HOST="unix://$RUN_DIR/docker$ATTEMPT.sock"
-  "$DOCKERD" --config-file "$RUN_DIR/daemon.json" --storage-driver vfs --iptables=false --ip-forward=false \
+  "$DOCKERD" --config-file "$RUN_DIR/daemon.json" --storage-driver "$STORAGE" --iptables=false --ip-forward=false \
     --ip-masq=false --bridge=none --default-address-pool "base=198.51.100.0/24,size=27" \
     --data-root "$DATA" --exec-root "$ex" -H "$DOCKER_HOST" --pidfile "$RUN_DIR/docker$ATTEMPT.pid" \
     >"$log" 2>&1 </dev/null &
@@ -157,7 +172,12 @@ start_engine() {  # a dockerd on $DATA; 0 once it answers, else 1 with the reaso
     sleep 0.5
   done
 }
-if ! start_engine; then
+if ! start_engine && [ "$STORAGE" = overlay2 ] && [ -z "${LCS_DOCKER_STORAGE:-}" ]; then
+  say "the engine did not start with overlay2 storage ($WHY); once more with vfs"
+  STORAGE=vfs
+  start_engine || true
+fi
+if [ -z "$DPID" ]; then
   [ "$DATA_IS_TEMP" = 0 ] || skip "the Docker engine cannot start: $WHY"
   # perhaps the kept data root is broken (a killed run): once more on a fresh one before giving up
   say "the engine did not start on $DATA ($WHY); once more on a fresh data root"
@@ -165,7 +185,7 @@ if ! start_engine; then
   DATA="$(mktemp -d /var/tmp/lcs-docker-data.XXXXXX)"; DATA_IS_TEMP=1
   start_engine || skip "the Docker engine cannot start: $WHY"
 fi
-say "private engine up: $("$DOCKER" version -f '{{.Server.Version}}'), data root $DATA, socket ${DOCKER_HOST#unix://}"
+say "private engine up: $("$DOCKER" version -f '{{.Server.Version}}'), $STORAGE storage, data root $DATA, socket ${DOCKER_HOST#unix://}"
 
 command -v debootstrap >/dev/null 2>&1 || fail "debootstrap is missing (apt-get install debootstrap)"
 if "$DOCKER" compose version >/dev/null 2>&1; then COMPOSE_KIND=v2
@@ -250,21 +270,18 @@ cached=$(grep -c '^#[0-9]* CACHED' "$RUN_DIR/build.log" || true)
 SIZE=$("$DOCKER" image inspect -f '{{.Size}}' "$IMAGE")
 say "image $IMAGE: $(awk -v s="$SIZE" 'BEGIN { printf "%.2f GB", s / 1e9 }') ($SIZE bytes), built in $BUILD_S s ($cached steps cached)"
 if [ -n "$CA" ]; then  # the CA bundle was used, not stored: no file of the image has its bytes
-  # (vfs keeps the image's whole file system in the directory of its top layer, found by its chain ID)
-  chain=""
-  for d in $("$DOCKER" image inspect -f '{{range .RootFS.Layers}}{{.}} {{end}}' "$IMAGE"); do
-    if [ -z "$chain" ]; then chain=$d; else chain="sha256:$(printf '%s %s' "$chain" "$d" | sha256sum | cut -d' ' -f1)"; fi
-  done
-  top="$DATA/vfs/dir/$(cat "$DATA/image/vfs/layerdb/sha256/${chain#sha256:}/cache-id" 2>/dev/null)"
-  [ -d "$top/opt/lane_change_sim" ] || fail "cannot find the image's files ($top)"
+  # (read in a container of the image, whatever the storage driver: the merged file system as a run sees it)
   ca_sum=$(sha256sum <"$CA" | cut -d' ' -f1)
-  found=$(find "$top" -xdev -type f -size "$(stat -c %s "$CA")c" -exec sha256sum {} + | grep "^$ca_sum" || true)
-  [ ! -e "$top/run/secrets/pip_ca" ] || found="$found $top/run/secrets/pip_ca"
+  found=$(timeout 300 "$DOCKER" run --rm --network none --entrypoint /bin/sh "$IMAGE" -c \
+    "[ -d /opt/lane_change_sim ] || echo MISSING; [ ! -e /run/secrets/pip_ca ] || echo /run/secrets/pip_ca;
+     find / -xdev -type f -size $(stat -c %s "$CA")c -exec sha256sum {} + | grep '^$ca_sum' || true") ||
+    fail "could not read the image's files in a container"
+  [ "$found" != MISSING ] || fail "the image holds no /opt/lane_change_sim"
   [ -z "$found" ] || fail "the image holds the build's CA bundle: $found"
   say "the image holds no copy of $CA"
 fi
-# keep what this build used, nothing older: vfs stores every layer as a full copy (the image alone takes
-# about 3.5 times its size on disk)
+# keep what this build used, nothing older (with vfs every layer is a full copy: the image alone takes about
+# 3.5 times its size on disk)
 tp=$SECONDS
 timeout 120 "$DOCKER" image prune -f >/dev/null 2>&1 || true
 timeout 300 "$DOCKER" builder prune -f --filter "until=$(( SECONDS - tb + 120 ))s" >/dev/null 2>&1 || true
@@ -299,7 +316,15 @@ else  # Debian's docker-compose 1.29 knows no top-level `name:` (the project nam
 fi
 say "compose: core, lkv_host, lcv_host on an internal network $SUBNET, ROS_DOMAIN_ID=$LCS_DOMAIN ($COMPOSE_KIND)"
 tb=$SECONDS
-timeout 180 "${COMPOSE[@]}" up -d --no-build >"$BAGS/compose-up.log" 2>&1 || { cat "$BAGS/compose-up.log" >&2; fail "compose up failed"; }
+# the client's read timeout is 60 s by default, which creating containers on a busy machine (or on vfs) outlasts:
+# give it 5 min, and start once more from nothing should the first attempt fail all the same
+export COMPOSE_HTTP_TIMEOUT=300 DOCKER_CLIENT_TIMEOUT=300
+if ! timeout 420 "${COMPOSE[@]}" up -d --no-build >"$BAGS/compose-up.log" 2>&1; then
+  say "compose up failed once ($(grep -v '^\s*$' "$BAGS/compose-up.log" | tail -n 1 | cut -c1-200)); removing what it made, once more"
+  timeout 120 "${COMPOSE[@]}" down -v --remove-orphans -t 5 >/dev/null 2>&1 || true
+  rm -rf "${BAGS:?}/compose" && mkdir -p "$BAGS/compose"
+  timeout 420 "${COMPOSE[@]}" up -d --no-build >"$BAGS/compose-up.log" 2>&1 || { cat "$BAGS/compose-up.log" >&2; fail "compose up failed twice"; }
+fi
 declare -A CID
 for s in core lkv_host lcv_host; do
   CID[$s]=$("${COMPOSE[@]}" ps -q "$s")

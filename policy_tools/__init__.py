@@ -2,8 +2,23 @@
 
 Woo & Ahn, "Cooperative and Interaction-aware Driver Model for Lane Change Maneuver" (eq. 1-15).
 """
+from __future__ import annotations
+
+from typing import Any
+
+from .cache import configure_numba
+
 __version__ = "0.1.0"
-
-from .policy import Policy, load_policy  # noqa: E402
-
 __all__ = ["Policy", "load_policy", "__version__"]
+
+configure_numba()  # before any compiled kernel is defined: one cache of them, however this process started
+
+
+def __getattr__(name: str) -> Any:
+    """``Policy`` and ``load_policy`` on first use: importing numba costs 0.3-0.9 s, which commands that never
+    touch a policy (and every node's start) should not pay."""
+    if name in ("Policy", "load_policy"):
+        from . import policy
+
+        return getattr(policy, name)
+    raise AttributeError(f"module 'policy_tools' has no attribute {name!r}")

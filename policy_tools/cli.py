@@ -15,7 +15,6 @@ from .grid import Axis
 from .mdp import ConfigError, MDPConfig
 from .execution import SCHEDULER_HELP, SchedulerError
 from .npzfile import ModelFileError
-from .zoo import ZooError
 from .tpm import DEFAULT_COND_AXES, DEFAULT_OUT_AX, DEFAULT_OUT_AY, TPM, Smoothing, check_size
 
 
@@ -191,6 +190,40 @@ def _cmd_defaults(a: argparse.Namespace) -> int:
     return 1 if problems else 0
 
 
+def _prepare_items(items: list[str]) -> list[tuple[str, str]]:
+    """ROLE[=POLICY] items -> (role, policy spec); each role once."""
+    out: dict[str, str] = {}
+    for item in items or ["lkv", "lcv"]:
+        role, _, spec = item.partition("=")
+        if role not in ("lkv", "lcv"):
+            raise SystemExit(f"policy-tools prepare: {item!r}: expected lkv or lcv, optionally =POLICY (a .npz file, "
+                             "a character or a zoo selector)")
+        if role in out:
+            raise SystemExit(f"policy-tools prepare: role {role} given twice ({role}={out[role]!r} and {item!r})")
+        out[role] = spec
+    return list(out.items())
+
+
+def _cmd_prepare(a: argparse.Namespace) -> int:
+    from .defaults import resolve_policy, unsolved_policy
+    from .policy import load_policy
+
+    for role, spec in _prepare_items(a.items):
+        what = f"the {role.upper()} policy" + (f" {spec!r}" if spec else " (default)")
+        pending = unsolved_policy(role, spec)
+        if pending is not None:
+            print(f"policy-tools prepare: {what} is not solved yet (first use): solving it now into {pending.parent} "
+                  "(about 10-30 s on 2 cores, once)", file=sys.stderr, flush=True)
+        path = resolve_policy(role, spec, progress=not a.quiet)
+        if pending is None and spec:  # a file or a zoo's: usable by this role's driver? (a driver checks it again)
+            policy = load_policy(path)
+            if policy.role != role:
+                raise ValueError(f"{role}={spec}: {path} is an {policy.role.upper()} policy, but it is given for the "
+                                 f"{role.upper()}")
+        print(f"{role.upper()}: {path}" + (" (solved now)" if pending is not None else " (ready)"))
+    return 0
+
+
 def _cmd_evaluate(a: argparse.Namespace) -> int:
     from sim_bridge.evaluation.cli import run_evaluate
 
@@ -335,6 +368,17 @@ def parser() -> argparse.ArgumentParser:
     d.add_argument("--write", action="store_true", help="rewrite the shipped TPMs instead of checking them")
     d.set_defaults(func=_cmd_defaults)
 
+    q = sub.add_parser("prepare", help="solve the default policies (or the ones named) into the cache, once",
+                       description="Make sure every SDP policy a run needs is solved: the default characters are "
+                                   "solved on first use and cached ($LANE_CHANGE_CACHE, else ~/.cache/lane_change_sim); "
+                                   "files and zoo selectors are checked.  run_scenario.sh calls this before a run "
+                                   "starts, so no node has to solve while the clock waits.")
+    q.add_argument("items", nargs="*", metavar="ROLE[=POLICY]",
+                   help="lkv or lcv, with a policy as the drivers take it: a .npz file, a character (aggressive, "
+                        "conservative, calibrated) or ZOO@key=value (default: lkv lcv, the default characters)")
+    q.add_argument("--quiet", action="store_true", help="no progress bar")
+    q.set_defaults(func=_cmd_prepare)
+
     w = sub.add_parser("sweep", help="the policy zoo: solve every driver character once (resumable, parallel, Dask)",
                        description="Solve the default MDP of each role for every value of its character weight; each "
                                    "policy is named by the hash of its MDP and TPM, so finished ones are never solved "
@@ -374,8 +418,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
     try:
         return int(args.func(args) or 0)
-    except (DataError, ConfigError, ModelFileError, FileNotFoundError, SchedulerError, ZooError, ValueError,
-            OSError) as exc:
+    except (DataError, ConfigError, ModelFileError, FileNotFoundError, SchedulerError, ValueError, OSError) as exc:
         if args.debug:
             raise
         print(f"policy-tools {args.command}: error: {exc}", file=sys.stderr)

@@ -12,20 +12,21 @@ import json
 import os
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
 from . import __version__
+from .cache import policies_dir
 from .data.interactions import ExtractSettings, tpm_samples
 from .data.tracks import DataError
 from .mdp import MDPConfig
 from .npzfile import sha256_of
-from .policy import Policy
-from .solver import policy_iteration
-from .sources import Collection, collect
 from .tpm import DEFAULT_COND_AXES, DEFAULT_OUT_AX, DEFAULT_OUT_AY, TPM, Axis, Samples, Smoothing, build
-from .validation import TpmAxes, cross_validate
+
+if TYPE_CHECKING:  # the solver, the policy look-up and the data readers are imported where used (slow imports)
+    from .policy import Policy
+    from .sources import Collection
 
 MODELS = Path(__file__).parent / "models"
 REPO = Path(__file__).resolve().parent.parent
@@ -42,6 +43,8 @@ EXCLUDED = {"USA_US101-3_3_T-1.xml": "critical variant (commonroad-io test scena
             "USA_US101-6_2_T-1.xml": "critical variant, trajectories edited",
             "USA_US101-32_1_T-1.xml": "optimized towards criticality"}
 STEP_S = 0.5  # the default MDPs' dt
+#: a solve's progress callback: it gets each policy iteration's record (see policy_tools.solver)
+OnIteration = Callable[[dict[str, Any]], None]
 CV_FOLDS = 5  # grouped folds that choose the shipped TPMs' smoothing
 
 
@@ -67,6 +70,8 @@ def build_tpm_from(role: str, ngsim: list[str], commonroad: list[str], step_s: f
                    exclude: dict[str, str] | None = None, cv_folds: int = CV_FOLDS) -> TPM:
     """Read the sources, extract the unique interactions and build the role's TPM with full provenance.
     ``smoothing=None`` chooses it by grouped ``cv_folds``-fold cross-validation (recorded in the file)."""
+    from .validation import TpmAxes, cross_validate
+
     col = _collection(tuple(ngsim), tuple(commonroad), settings, root, tuple(bags), frozenset(exclude or ()))
     per = [tpm_samples([it], role, step_s) for it in col.interactions]
     samples = Samples.concat(per)
@@ -96,6 +101,8 @@ def build_tpm_from(role: str, ngsim: list[str], commonroad: list[str], step_s: f
 def _collection(ngsim: tuple[str, ...], commonroad: tuple[str, ...], settings: ExtractSettings, root: Path | None,
                 bags: tuple[str, ...], exclude: frozenset[str]) -> Collection:
     """The sources' unique interactions (kept for the next role or the human reference in this process)."""
+    from .sources import collect
+
     return collect(list(ngsim), list(commonroad), settings, root, list(bags), exclude)
 
 
@@ -166,46 +173,63 @@ def check_defaults(data: Path | None = None) -> list[str]:
     return problems
 
 
-def cache_dir() -> Path:
-    return Path(os.environ.get("LANE_CHANGE_CACHE", Path.home() / ".cache" / "lane_change_sim"))
-
-
 def solve_policy(cfg: MDPConfig, tpm: TPM, digest: str, tpm_sha256: str = "", tpm_name: str = "",
-                 progress: bool = True) -> Policy:
-    """Solve ``cfg`` against ``tpm``; the policy records the TPM's content hash (and file sha256 and name)."""
-    result = policy_iteration(cfg, tpm, progress=progress)
+                 progress: bool = True, on_iteration: OnIteration | None = None) -> Policy:
+    """Solve ``cfg`` against ``tpm``; the policy records the TPM's content hash (and file sha256 and name).
+    ``on_iteration`` gets every iteration's record as it ends (progress for a caller without a terminal bar)."""
+    from .policy import Policy
+    from .solver import policy_iteration
+
+    result = policy_iteration(cfg, tpm, progress=progress, on_iteration=on_iteration)
     meta = {"tpm_sha256": tpm_sha256, "tpm_file": tpm_name, "tpm_digest": digest, "solver": result.report,
             "built_by": f"policy_tools {__version__}"}
     return Policy(cfg, result.policy, result.value, meta)
 
 
-def solve_to_policy(cfg: MDPConfig, tpm: TPM, tpm_file: Path | str, progress: bool = True) -> Policy:
-    return solve_policy(cfg, tpm, tpm_digest(tpm), sha256_of(tpm_file), Path(tpm_file).name, progress)
+def solve_to_policy(cfg: MDPConfig, tpm: TPM, tpm_file: Path | str, progress: bool = True,
+                    on_iteration: OnIteration | None = None) -> Policy:
+    return solve_policy(cfg, tpm, tpm_digest(tpm), sha256_of(tpm_file), Path(tpm_file).name, progress, on_iteration)
 
 
-def default_policy(role: str, character: str = "", progress: bool = True) -> Path:
-    """Path of the default policy for ``role`` (and driver character), solving and caching it if needed."""
+def default_policy_file(role: str, character: str = "") -> Path:
+    """Where the default policy of ``role`` (and driver character) is cached, solved or not."""
     cfg_file = config_path(role, character)
     if not cfg_file.is_file():
         raise FileNotFoundError(f"{cfg_file}: no default MDP configuration for role {role!r} character {character!r}")
     key = hashlib.sha256(cfg_file.read_bytes() + sha256_of(tpm_path(role)).encode() + __version__.encode()).hexdigest()[:16]
-    out = cache_dir() / f"{cfg_file.stem}-{key}.npz"
+    return policies_dir() / f"{cfg_file.stem}-{key}.npz"
+
+
+def default_policy(role: str, character: str = "", progress: bool = True, on_iteration: OnIteration | None = None) -> Path:
+    """Path of the default policy for ``role`` (and driver character), solving and caching it if needed."""
+    out = default_policy_file(role, character)
     if not out.is_file():
-        cfg = MDPConfig.load(cfg_file)
-        solve_to_policy(cfg, TPM.load(tpm_path(role)), tpm_path(role), progress).save(out)
+        cfg = MDPConfig.load(config_path(role, character))
+        solve_to_policy(cfg, TPM.load(tpm_path(role)), tpm_path(role), progress, on_iteration).save(out)
     return out
 
 
-def resolve_policy(role: str, spec: str) -> Path:
+def unsolved_policy(role: str, spec: str) -> Path | None:
+    """The cache file that :func:`resolve_policy` would first have to solve for ``spec``, or None when the
+    policy is ready (a file, a zoo selector or a default character already solved)."""
+    from .zoo import is_selector
+
+    if spec.endswith(".npz") or is_selector(spec):
+        return None
+    out = default_policy_file(role, spec)
+    return None if out.is_file() else out
+
+
+def resolve_policy(role: str, spec: str, progress: bool = False, on_iteration: OnIteration | None = None) -> Path:
     """A policy file from a driver's policy option: a ``.npz`` file, a zoo selector ``ZOO@key=value`` or
-    a default character ('' neutral, 'aggressive', 'conservative'; solved and cached on first use)."""
+    a default character ('' neutral, 'aggressive', 'conservative', 'calibrated'; solved and cached on first use)."""
     from .zoo import is_selector, select
 
     if spec.endswith(".npz"):
         return Path(spec)
     if is_selector(spec):
         return select(spec, role)
-    return default_policy(role, spec, progress=False)
+    return default_policy(role, spec, progress, on_iteration)
 
 
 def tpm_digest(tpm: TPM) -> str:
@@ -223,4 +247,4 @@ def cached_policy(cfg: MDPConfig, tpm: TPM, progress: bool = False) -> Path:
     hash of both (so a finished solve is never repeated)."""
     from .zoo import Job, solve_many
 
-    return solve_many([Job(cfg, tpm)], cache_dir(), workers=1, progress=progress)[0]
+    return solve_many([Job(cfg, tpm)], policies_dir(), workers=1, progress=progress)[0]

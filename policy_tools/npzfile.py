@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -37,10 +38,14 @@ def save(path: str | Path, kind: str, version: int, meta: dict[str, Any], arrays
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     doc = {"format": kind, "version": version, **meta}
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.savez_compressed(f, meta=np.array(json.dumps(doc, sort_keys=True)), **arrays)
-    tmp.replace(path)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")  # per process: two solving the same file do not collide
+    try:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, meta=np.array(json.dumps(doc, sort_keys=True)), **arrays)
+        tmp.replace(path)
+    except BaseException:  # a full disk, a signal: no half-written file is left behind
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def check_sizes(path: str | Path, kind: str = "model") -> None:

@@ -640,8 +640,10 @@ def initial_policy(cfg: MDPConfig) -> np.ndarray:
     return np.full(cfg.shape, a0, np.int32)
 
 
-def policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool = True, max_iter: int | None = None) -> SolveResult:
-    """Solve the MDP; the report lists per-iteration policy changes, residuals and timings.
+def policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool = True, max_iter: int | None = None,
+                     on_iteration: Callable[[dict[str, Any]], None] | None = None) -> SolveResult:
+    """Solve the MDP; the report lists per-iteration policy changes, residuals and timings.  ``on_iteration``, if
+    given, gets each iteration's record as it ends (``max_iter`` and the elapsed ``wall_s`` added).
 
     BLAS runs single-threaded meanwhile: BiCGSTAB's vector operations are tiny next to the compiled
     products, and OpenBLAS threads spinning after each call slowed the parallel kernels by half.
@@ -650,10 +652,11 @@ def policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool = True, max_iter: 
 
     check_memory(cfg, tpm)
     with threadpool_limits(limits=1, user_api="blas"):
-        return _policy_iteration(cfg, tpm, progress, max_iter)
+        return _policy_iteration(cfg, tpm, progress, max_iter, on_iteration)
 
 
-def _policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool, max_iter: int | None) -> SolveResult:
+def _policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool, max_iter: int | None,
+                      on_iteration: Callable[[dict[str, Any]], None] | None) -> SolveResult:
     s = cfg.solver
     max_iter = int(max_iter or s.get("max_iter", 50))
     rtol = float(s.get("eval_rtol", 1e-8))
@@ -693,6 +696,7 @@ def _policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool, max_iter: int | 
                 converged = True
                 rec.update(eval_iterations=0, eval_residual=res, eval_s=0.0)
                 iterations.append(rec)
+                _tell(on_iteration, rec, max_iter, t0)
                 break
             # stable under a loose evaluation: evaluate it to the full tolerance (true residual), check again
             J, n_ev, res = op.evaluate(pol, J, rtol, eval_maxiter, residual=True)
@@ -701,6 +705,7 @@ def _policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool, max_iter: int | 
                 converged = True
                 rec.update(eval_iterations=0, eval_residual=res, eval_s=round(time.perf_counter() - te, 4))
                 iterations.append(rec)
+                _tell(on_iteration, rec, max_iter, t0)
                 break
         else:
             scale = float(np.max(np.abs(J))) or 1.0
@@ -712,8 +717,9 @@ def _policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool, max_iter: int | 
         slack -= 2.0 * cfg.gamma * op.local_max(np.abs(J - J_prev)) + 1e-12 * (float(np.max(np.abs(J))) + 1.0)
         rec.update(eval_iterations=n_ev, eval_residual=res, eval_s=round(time.perf_counter() - te, 4))
         iterations.append(rec)
+        _tell(on_iteration, rec, max_iter, t0)
     bar.close()
-    report = {
+    summary = {
         "method": "policy iteration (matrix-free BiCGSTAB evaluation)",
         "converged": converged,
         "iterations": iterations,
@@ -724,4 +730,9 @@ def _policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool, max_iter: int | 
         "setup_s": round(t_setup, 4),
         "wall_s": round(time.perf_counter() - t0, 4),
     }
-    return SolveResult(pol, J, report)
+    return SolveResult(pol, J, summary)
+
+
+def _tell(on_iteration: Callable[[dict[str, Any]], None] | None, rec: dict[str, Any], max_iter: int, t0: float) -> None:
+    if on_iteration is not None:
+        on_iteration({**rec, "max_iter": max_iter, "wall_s": round(time.perf_counter() - t0, 2)})

@@ -27,7 +27,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.ndimage import gaussian_filter
 
 from . import npzfile
 from .checks import require_memory
@@ -221,6 +220,8 @@ def smooth(counts: np.ndarray, s: Smoothing) -> tuple[np.ndarray, np.ndarray]:
     n_g = flat.sum(axis=(0, 1, 2))
     q_g = (n_g + s.uniform_prior / n_out) / (n_g.sum() + s.uniform_prior)
     sigma = (s.sigma_bins,) * 3 + (0,)
+    from scipy.ndimage import gaussian_filter  # here: scipy.ndimage costs 0.3 s to import
+
     n_nb_w = gaussian_filter(flat, sigma=sigma, mode="constant", truncate=3.0) if s.sigma_bins > 0 else flat.copy()
     N_nb = n_nb_w.sum(axis=-1, keepdims=True)
     q_nb = (n_nb_w + s.kappa_nb * q_g) / np.maximum(N_nb + s.kappa_nb, 1e-300)

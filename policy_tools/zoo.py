@@ -28,7 +28,7 @@ from .tpm import TPM
 
 INDEX = "index.json"
 #: what a zoo folder holds: its index and policy files named <name>-<key>.npz (and their temporary files)
-_ZOO_FILE = re.compile(r"index\.json(\.tmp)?|[\w.-]+-[0-9a-f]{16}\.npz(\.tmp)?")
+_ZOO_FILE = re.compile(r"index\.json(\.tmp)?|[\w.-]+-[0-9a-f]{16}\.npz(\.\d+\.tmp)?")
 CHARACTER = {"lkv": "alpha_agg", "lcv": "beta_agg"}
 
 
@@ -100,13 +100,15 @@ def write_index(folder: Path) -> list[dict[str, Any]]:
     """Rewrite ``index.json`` from the policy files in the folder (atomically)."""
     entries = []
     for p in sorted(folder.glob("*.npz")):
-        if p.name.endswith(".tmp.npz"):
-            continue
         pol = Policy.load(p)
         entries.append(_entry(p, pol, pol.meta.get("tpm_digest", "")))
     tmp = folder / (INDEX + ".tmp")
-    tmp.write_text(json.dumps({"policies": entries}, indent=1) + "\n")
-    tmp.replace(folder / INDEX)
+    try:
+        tmp.write_text(json.dumps({"policies": entries}, indent=1) + "\n")
+        tmp.replace(folder / INDEX)
+    except BaseException:  # a full disk: the previous index stays, no partial file
+        tmp.unlink(missing_ok=True)
+        raise
     return entries
 
 

@@ -163,7 +163,10 @@ def test_compose_test_override_keeps_off_docker_defaults_and_private_ranges():
     for svc in override["services"].values():
         assert svc["environment"]["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SUBNET"
         assert "LCS_DOMAIN" in svc["environment"]["ROS_DOMAIN_ID"]
-    for flag in ("--bridge=none", "--iptables=false", "--storage-driver vfs", "--network host", "--network none",
+    for flag in ("--bridge=none", "--iptables=false", '--storage-driver "$STORAGE"', "--network host", "--network none",
                  "ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST"):
         assert flag in script, flag
+    # overlay2 where the kernel mounts overlayfs (containers share the image's layers), vfs otherwise
+    assert 'STORAGE="${LCS_DOCKER_STORAGE:-$(overlay_works && echo overlay2 || echo vfs)}"' in script
+    assert "STORAGE=vfs" in script  # and vfs when the engine will not start on overlay2
     assert "pip_ca" in script and "--secret" in script

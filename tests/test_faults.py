@@ -1,6 +1,9 @@
 """The fault-injection matrix: every node kind x SIGKILL mid-run, SIGSTOP for 10 s mid-run, a crash at
 start.  For each: run_scenario.sh ends within a stated bound, its exit status and summary.json name the
-fault and the node, no process of the run is left, and the bag opens in rosbags up to the fault.
+fault and the node, no process of the run is left, and the bag opens in rosbags up to the fault.  Every
+bound counts from the fault: the moment of the kill or stop, or, for a crash at start, the moment the
+injected exception was raised (the crashing node writes it down), never from the launch, so start-up time
+under load cannot break them.
 
 The runs are paced to the wall clock (``--realtime 1``) so that "mid-run" is a moment the test can aim
 at: it waits for /clock to pass 1 s of simulated time, then strikes.  Three runs go at once, each on its
@@ -24,7 +27,11 @@ from ros_helpers import SCRIPT, Spinning, ros_env
 
 INJECT = Path(__file__).parent / "fault_injection"
 ARTIFACTS = REPO / "test-artifacts"
-BOUND_S = 20.0  # from the fault (or from the start, for a crash at start) to the script's exit
+#: from the fault to the script's exit: a kill or a crash is seen by the script itself, a stopped participant by
+#: the clock's 3 s answer timeout (a stopped clock by the others' 5 s clock timeout); observers and the teleop
+#: get 12 s more, as their runs go on to the end
+BOUND_S = {"SIGKILL": 10.0, "crash at start": 10.0, "SIGSTOP 10 s": 15.0}
+NOTICED_S = 3.0  # from a kill or a crash to the script's noting it (summary.json: fault_noticed_unix_s)
 
 #: node kind -> (the run it is part of, its process name in the run's logs, its ROS node name)
 RUNS = {
@@ -56,7 +63,8 @@ class Result:
     rc: int = -1
     stderr: str = ""
     summary: dict = field(default_factory=dict)
-    seconds: float = 0.0  # fault (or start) -> script exit
+    seconds: float = 0.0  # fault -> script exit
+    noticed_s: float | None = None  # fault -> the script noticed it (the faults the script judges)
     leftovers: list[str] = field(default_factory=list)
     bag_messages: int = 0
     bag_last_odom_s: float = -1.0
@@ -122,15 +130,17 @@ def run_case(kind: str, fault: str, root: Path) -> Result:
     env = ros_env()
     domain = env["ROS_DOMAIN_ID"]
     out = root / f"{kind.replace(' ', '-')}-{fault.split()[0]}"
+    mark = root / f"{out.name}.crash"
     if fault == "crash at start":
         env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(INJECT), env.get("PYTHONPATH", "")]))
         exe = ros_name.rpartition("/")[2]
         ns = ros_name.rpartition("/")[0]
         env["LCS_CRASH_AT_START"] = f"{exe}:{ns}" if ns else exe
+        env["LCS_CRASH_MARK"] = str(mark)
     args = ["bash", str(SCRIPT), *RUNS[run], "--seed", "7", "--realtime", "1", "--start-delay", "1", "--no-rrd",
             "--out", str(out)]
     watch = ClockWatch(int(domain)) if fault != "crash at start" else None
-    t0 = time.monotonic()
+    t0 = time.time()  # wall time: the crash mark comes from another process
     p = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     timer = None
     try:
@@ -144,7 +154,7 @@ def run_case(kind: str, fault: str, root: Path) -> Result:
                 p.kill()
                 return res
             res.struck_at_s = watch.t
-            t0 = time.monotonic()
+            t0 = time.time()
             if fault == "SIGKILL":
                 os.kill(pid, signal.SIGKILL)
             else:
@@ -153,7 +163,12 @@ def run_case(kind: str, fault: str, root: Path) -> Result:
                 timer.start()
         _, res.stderr = p.communicate(timeout=120)
         res.rc = p.returncode
-        res.seconds = time.monotonic() - t0
+        if fault == "crash at start":
+            if not mark.exists():
+                res.error = f"the injected crash did not happen (no {mark.name})"
+                return res
+            t0 = float(mark.read_text())
+        res.seconds = time.time() - t0
     except subprocess.TimeoutExpired:
         p.kill()
         res.error = "the script did not end within 120 s"
@@ -170,6 +185,8 @@ def run_case(kind: str, fault: str, root: Path) -> Result:
         _signal(pid, signal.SIGKILL)
     if (out / "summary.json").exists():
         res.summary = json.loads((out / "summary.json").read_text())
+        if "fault_noticed_unix_s" in res.summary:
+            res.noticed_s = res.summary["fault_noticed_unix_s"] - t0
     if list(out.glob("*.mcap")):
         try:
             res.bag_messages, res.bag_last_odom_s = read_bag(out)
@@ -198,13 +215,16 @@ def matrix(request, tmp_path_factory) -> dict[tuple[str, str], Result]:
         futures = {case: pool.submit(run_case, *case, root) for case in selected}
         results = {case: f.result() for case, f in futures.items()}
     ARTIFACTS.mkdir(exist_ok=True)
-    lines = ["| node | fault | exit | end_reason | named in summary.json | script ended after, s |", "|---|---|---|---|---|---|"]
+    lines = ["| node | fault | exit | end_reason | named in summary.json | noticed after, s | script ended after, s |",
+             "|---|---|---|---|---|---|---|"]
     for (kind, fault), r in results.items():
         named = r.summary.get("node") or ", ".join(f["node"] for f in r.summary.get("observer_faults", [])) or \
             ", ".join(sorted({e["reason"].split(" for ")[0].removeprefix("no command from ")
                               for e in r.summary.get("driver_events", []) if "vehicle_dynamics" not in e["reason"]
                               and e["state"] == "fallback" and e["reason"].startswith("no command")}))
-        lines.append(f"| {kind} | {fault} | {r.rc} | {r.summary.get('end_reason', '-')} | {named or '-'} | {r.seconds:.1f} |")
+        noticed = "-" if r.noticed_s is None else f"{r.noticed_s:.1f}"
+        lines.append(f"| {kind} | {fault} | {r.rc} | {r.summary.get('end_reason', '-')} | {named or '-'} | {noticed} | "
+                     f"{r.seconds:.1f} |")
     (ARTIFACTS / "fault_matrix.md").write_text("\n".join(lines) + "\n")
     return results
 
@@ -215,7 +235,7 @@ def test_fault(matrix, kind, fault):
     ros_name = KINDS[kind][1]
     where = f"{kind} / {fault}: exit {r.rc}, {r.seconds:.1f} s, summary {r.summary}\n{r.stderr[-2000:]}"
     assert not r.error, f"{r.error}\n{where}"
-    assert r.seconds < BOUND_S + (12.0 if kind in OBSERVERS or kind == "teleop_joystick" else 0.0), where
+    assert r.seconds < BOUND_S[fault] + (12.0 if kind in OBSERVERS or kind == "teleop_joystick" else 0.0), where
     assert not r.leftovers, f"processes left: {r.leftovers}\n{where}"
     assert "Traceback" not in r.stderr, where
     if kind in OBSERVERS and fault != "crash at start":
@@ -236,6 +256,8 @@ def test_fault(matrix, kind, fault):
         expected = {"SIGKILL": "killed by signal 9", "crash at start": "crashed",
                     "SIGSTOP 10 s": "stopped answering" if kind != "sim_clock" else "no /clock"}[fault]
         assert expected in r.summary["fault"], where
+        if fault != "SIGSTOP 10 s":  # a death the script sees itself, at once
+            assert r.noticed_s is not None and 0.0 <= r.noticed_s < NOTICED_S, where
     if fault != "crash at start":  # the bag opens in an independent reader, and holds the run up to the fault
         assert r.bag_messages > 0, where
         assert r.bag_last_odom_s >= r.struck_at_s - 1.0, where

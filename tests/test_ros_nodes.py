@@ -68,8 +68,13 @@ def test_mismatched_policy_stops_the_run_at_start(tmp_path):
     lcv_policy = str(default_policy("lcv", progress=False))
     r = run_script(["--lkv-policy", lcv_policy, "--seed", "0", "--out", str(tmp_path / "run")], ros_env(), timeout=60)
     assert r.returncode == 2
-    assert "lkv-sdp_driver could not start" in r.stderr and "is an LCV policy" in r.stderr
+    assert f"lkv={lcv_policy}: {lcv_policy} is an LCV policy, but it is given for the LKV" in r.stderr, r.stderr
+    assert not (tmp_path / "run/logs/sim_clock.log").exists()  # refused before any node started
     assert "ROS_DOMAIN_ID was not set" not in r.stderr
+    # the node refuses it too, started by hand (as `ros2 run` starts it)
+    n = subprocess.run([Path(sys.executable).parent / "sdp_driver", "--ros-args", "-r", "__ns:=/lkv", "-p",
+                        f"policy:={lcv_policy}"], env=ros_env(), capture_output=True, text=True, timeout=60)
+    assert n.returncode == 2 and "is an LCV policy, but this driver drives the LKV" in n.stderr, n.stderr
     assert not node_processes()
     env = ros_env()
     del env["ROS_DOMAIN_ID"]  # unset: the run takes a domain of its own and says which

@@ -19,7 +19,6 @@ from dataclasses import asdict, dataclass
 from typing import Iterable
 
 import numpy as np
-from scipy.signal import savgol_filter
 
 from ..tpm import Samples
 from .tracks import Scene, VehicleTrack
@@ -94,6 +93,8 @@ def smooth(t: np.ndarray, p: np.ndarray, window_s: float, polyorder: int) -> tup
     if n <= polyorder:
         raise ValueError(f"track of {len(p)} samples is too short to smooth")
     kw = dict(window_length=n, polyorder=polyorder, delta=dt, mode="interp")
+    from scipy.signal import savgol_filter  # here: scipy.signal takes 0.7 s to import, and most commands never fit
+
     return savgol_filter(p, deriv=0, **kw), savgol_filter(p, deriv=1, **kw), savgol_filter(p, deriv=2, **kw)
 
 

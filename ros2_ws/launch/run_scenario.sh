@@ -182,13 +182,15 @@ exit_text() {  # exit status -> what it means
 }
 fault_summary() {  # node what-happened: summary.json for a run that ended by a fault the supervisor could not judge
   SCRIPT_FAULT=1
+  local noticed; noticed=$(date +%s.%N)  # when this script saw it (Unix time): the fault's own bounds count from it
   echo "run_scenario.sh: $2" >&2
-  python3 - "$OUT/summary.json" "$1" "$2" "$SEED" <<'PY'
+  python3 - "$OUT/summary.json" "$1" "$2" "$SEED" "$noticed" <<'PY'
 import json, sys
-path, node, fault, seed = sys.argv[1:]
+path, node, fault, seed, noticed = sys.argv[1:]
 try:  # the first judge of the run writes it
     with open(path, "x") as f:
-        json.dump({"end_reason": "fault", "fault": fault, "node": node, "seed": int(seed)}, f, indent=2)
+        json.dump({"end_reason": "fault", "fault": fault, "node": node, "seed": int(seed),
+                   "fault_noticed_unix_s": float(noticed)}, f, indent=2)
 except FileExistsError:
     pass
 PY
@@ -217,6 +219,21 @@ for role in ${HUMAN//,/ }; do  # a person drives a vehicle of this host from the
   fi
 done
 rm -f "$OUT/logs/.domain_checked" "$OUT/logs/.moving" "$OUT/logs/clock_fault.json"  # a reused --out: no stale marks
+# every SDP policy of this host ready before any node starts: a default solved on first use (with its progress
+# here), not by a driver while the clock waits for it
+PREPARE=()
+for role in lkv lcv; do
+  want "$role" || continue
+  kind=$LKV; policy=$LKV_POLICY
+  [ $role = lcv ] && { kind=$LCV; policy=$LCV_POLICY; }
+  [ "$kind" = sdp ] && PREPARE+=("$role=$(abs_policy "$policy")")
+done
+if [ ${#PREPARE[@]} -gt 0 ]; then
+  tools="$(command -v policy-tools || { [ -x "$REPO/.venv/bin/policy-tools" ] && echo "$REPO/.venv/bin/policy-tools"; })"
+  [ -n "$tools" ] || { echo "run_scenario.sh: policy-tools not found (pip install the project)" >&2; exit 2; }
+  "$tools" prepare "${PREPARE[@]}" >"$OUT/logs/prepare.log" || {
+    echo "run_scenario.sh: the SDP policies are not usable (policy-tools prepare ${PREPARE[*]}: see above)" >&2; exit 2; }
+fi
 if want core; then  # the clock first: it makes sure no other run uses this ROS domain before anything else starts
   AWAIT=""
   [ $RECORD = 1 ] && AWAIT=mcap_recorder

@@ -17,7 +17,6 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
-from scipy.special import ndtr
 
 from .vehicle import LENGTH, WIDTH, VehicleState
 
@@ -143,9 +142,17 @@ def safety_factor(h, sigma: float):
     return 2.0 * (1.0 - np.exp(-np.square(h) / (2 * sigma * sigma))) - 1.0
 
 
+def _ndtr(x):
+    """The standard normal CDF (scipy.special, imported on the first GT decision: its import costs every node
+    0.3 s at start)."""
+    from scipy.special import ndtr
+
+    return ndtr(x)
+
+
 def space_factor(t_gap, sigma: float):
     """2 Phi(t / sigma) - 1 on the signed time gap (LCV ahead > 0): grows with the longitudinal margin."""
-    return 2.0 * ndtr(np.asarray(t_gap) / sigma) - 1.0
+    return 2.0 * _ndtr(np.asarray(t_gap) / sigma) - 1.0
 
 
 def _headway(x_lcv, v_lcv, x_lkv, v_lkv):
@@ -171,7 +178,7 @@ def gt_payoff(a, a_f, lcv: VehicleState, lkv: VehicleState, t_lc: float, a_prev:
                       - safety_factor(_headway(lcv.x, lcv.vx, lkv.x, lkv.vx), p.sigma_h))
     u_space = 0.5 * (space_factor((xl - xk) / np.maximum(vk, 0.1), p.sigma_space)
                      - space_factor((lcv.x - lkv.x) / max(lkv.vx, 0.1), p.sigma_space))
-    beta = float(ndtr((p.q - p.mu_q) / p.sigma_q))
+    beta = float(_ndtr((p.q - p.mu_q) / p.sigma_q))
     f_w = np.exp(-p.w * np.square(np.asarray(a) - a_prev))
     return f_w * ((1 - beta) * u_safety + beta * u_space + 1.0) - 1.0
 

@@ -14,7 +14,6 @@ from typing import Any, Iterable
 import numpy as np
 from tqdm import tqdm
 
-from policy_tools import load_policy
 from policy_tools.checks import require_memory
 from policy_tools.defaults import resolve_policy
 from policy_tools.execution import executor
@@ -40,6 +39,8 @@ def check_runs(n_pairs: int, n_conditions: int, runs: int, option: str = "runs")
 
 @lru_cache(maxsize=16)
 def _policy(role: str, spec: str):
+    from policy_tools import load_policy
+
     return load_policy(resolve_policy(role, spec))
 
 

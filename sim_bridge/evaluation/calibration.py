@@ -20,7 +20,8 @@ from typing import Any
 import numpy as np
 
 from policy_tools import load_policy
-from policy_tools.defaults import cache_dir, config_path
+from policy_tools.cache import policies_dir
+from policy_tools.defaults import config_path
 from policy_tools.mdp import MDPConfig
 from policy_tools.tpm import TPM
 from policy_tools.zoo import Job, solve_many
@@ -68,7 +69,7 @@ def calibrate(cases: list[Case], fold: np.ndarray, role: str, fold_tpm: dict[int
     folds = sorted(fold_tpm)
     t0 = time.perf_counter()
     jobs = [Job(candidate_config(role, c, base), fold_tpm[f]) for c in cands for f in folds]
-    files = solve_many(jobs, cache_dir(), scheduler, workers, progress)
+    files = solve_many(jobs, policies_dir(), scheduler, workers, progress)
     solve_s = time.perf_counter() - t0
     err = np.zeros((len(cands), len(cases)))  # the error of case i under its own fold's policy of candidate c
     train = np.zeros((len(cands), len(folds)))

@@ -240,7 +240,8 @@ def _human_data(a: argparse.Namespace):
 
 def _sdp_policies(role: str, arg: str, per, fold, shipped, progress: bool = True) -> dict[int, object]:
     from policy_tools import load_policy
-    from policy_tools.defaults import cache_dir, config_path
+    from policy_tools.cache import policies_dir
+    from policy_tools.defaults import config_path
     from policy_tools.mdp import MDPConfig
     from policy_tools.validation import fold_tpms
     from policy_tools.zoo import Job, solve_many
@@ -249,7 +250,7 @@ def _sdp_policies(role: str, arg: str, per, fold, shipped, progress: bool = True
         return {-1: load_policy(arg)}
     cfg = MDPConfig.load(config_path(role, arg))
     tpms = fold_tpms(per, fold, shipped)
-    files = solve_many([Job(cfg, tpms[f]) for f in sorted(tpms)], cache_dir(), progress=progress)
+    files = solve_many([Job(cfg, tpms[f]) for f in sorted(tpms)], policies_dir(), progress=progress)
     return {f: load_policy(p) for f, p in zip(sorted(tpms), files)}
 
 

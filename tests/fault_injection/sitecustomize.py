@@ -1,7 +1,10 @@
 """Fault injection for tests/test_faults.py, put first on PYTHONPATH: with LCS_CRASH_AT_START=NODE or
-NODE:/NAMESPACE, that node raises in its constructor (a crash at start: an uncaught exception, exit 1)."""
+NODE:/NAMESPACE, that node raises in its constructor (a crash at start: an uncaught exception, exit 1).
+With LCS_CRASH_MARK=FILE it first writes the moment of the crash there (Unix time, s): the test's bounds
+count from the fault, not from the launch."""
 import os
 import sys
+import time
 
 _name, _, _ns = os.environ.get("LCS_CRASH_AT_START", "").partition(":")
 if _name and any(a.endswith(f"/{_name}") or a == _name for a in sys.argv[:1]) and (not _ns or f"__ns:={_ns}" in sys.argv):
@@ -11,6 +14,9 @@ if _name and any(a.endswith(f"/{_name}") or a == _name for a in sys.argv[:1]) an
 
     def _crash(self, node_name, *args, **kwargs):
         _init(self, node_name, *args, **kwargs)
+        if os.environ.get("LCS_CRASH_MARK"):
+            with open(os.environ["LCS_CRASH_MARK"], "w") as f:
+                f.write(repr(time.time()))
         raise RuntimeError(f"injected crash at start of {node_name}")
 
     rclpy.node.Node.__init__ = _crash

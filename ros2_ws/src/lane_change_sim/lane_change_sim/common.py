@@ -11,6 +11,7 @@ import math
 import os
 import signal
 import sys
+import threading
 import time
 from typing import Any, Callable
 
@@ -213,6 +214,40 @@ def report_ready(node: Node, is_ready: Callable[[], bool]) -> None:
             state["done"] = True
             pub.publish(String(data=node.get_name()))
     node.create_timer(0.1, check, clock=RclClock(clock_type=ClockType.STEADY_TIME))
+
+
+class GettingReady:
+    """Says on ``<ns>/driver_status`` (state ``preparing``, every 0.5 s from a thread of its own) that the node
+    is busy getting ready before it can answer, e.g. solving its policy; :meth:`done` says ``ready``.  The
+    clock holds step 0 for it (``prepare_timeout_s``) instead of calling a busy node silent.  The message
+    stays the same (the supervisor lists each change in the summary's driver events); the progress is a
+    value of its own."""
+
+    def __init__(self, node: Node, message: str) -> None:
+        self.node, self.message, self.progress = node, message, "starting"
+        self.pub = node.create_publisher(DiagnosticArray, "driver_status", RELIABLE)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._repeat, daemon=True)
+        self._thread.start()
+
+    def _status(self, state: str) -> DiagnosticArray:
+        return status_msg(self.node.get_fully_qualified_name(), state, self.message, 0, 1,
+                          {"progress": self.progress}, level=DiagnosticStatus.OK)
+
+    def _repeat(self) -> None:
+        while True:
+            self.pub.publish(self._status("preparing"))
+            if self._stop.wait(0.5):
+                return
+
+    def update(self, progress: str) -> None:
+        self.progress = progress
+
+    def done(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.progress = "done"
+        self.pub.publish(self._status("ready"))
 
 
 def json_msg(obj: Any) -> String:

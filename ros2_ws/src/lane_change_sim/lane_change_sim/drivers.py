@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
+import numpy as np
 from geometry_msgs.msg import AccelStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
@@ -22,6 +24,7 @@ from .common import (
     LATCHED,
     RELIABLE,
     ROLES,
+    GettingReady,
     StartupError,
     accel_msg,
     declare,
@@ -119,24 +122,51 @@ class SdpDriverNode(DriverNode):
 
     def make_driver(self):
         from policy_tools import load_policy
-        from policy_tools.defaults import resolve_policy
+        from policy_tools.defaults import unsolved_policy
         from policy_tools.npzfile import ModelFileError, sha256_of
         from policy_tools.zoo import ZooError
 
         spec = declare(self, "policy", "", "policy file (.npz), a default character: '' (neutral), "
-                                           "'aggressive', 'conservative', or a zoo selector ZOO@alpha_agg=0.01")
+                                           "'aggressive', 'conservative', 'calibrated', or a zoo selector ZOO@alpha_agg=0.01")
         lookup = declare(self, "lookup", "linear", "policy look-up", choices=("nearest", "linear"))
         try:
-            path = resolve_policy(self.role, spec)
+            pending = unsolved_policy(self.role, spec)
+            path = self._solve_first(spec, pending) if pending else self._resolve(spec)
             policy = load_policy(path, lookup)
         except (ModelFileError, FileNotFoundError, ZooError) as exc:
             raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'policy': {exc}") from None
         if policy.role != self.role:
             raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'policy': {path} is an "
                                f"{policy.role.upper()} policy, but this driver drives the {self.role.upper()}")
+        policy.action(np.zeros(5))  # the compiled look-up loaded (or compiled, on first use) before step 0
         self.info.update(policy=str(path), policy_sha256=sha256_of(path), tpm_sha256=policy.meta.get("tpm_sha256", ""),
                          lookup=lookup, character=spec if not spec.endswith(".npz") else "")
         return SdpDriver(policy, self.role)
+
+    def _resolve(self, spec: str, on_iteration=None) -> Path:
+        from policy_tools.defaults import resolve_policy
+
+        return resolve_policy(self.role, spec, on_iteration=on_iteration)
+
+    def _solve_first(self, spec: str, file: Path) -> Path:
+        """Solve a default policy that is not cached yet, saying so on the terminal (each iteration) and on
+        ``driver_status`` (the clock holds step 0 meanwhile)."""
+        what = f"the default {self.role.upper()} policy" + (f" '{spec}'" if spec else "")
+        log = self.get_logger()
+        log.warning(f"{what} is not solved yet (first use): solving it now (about 10-30 s on 2 cores) into "
+                    f"{file.parent}; `policy-tools prepare` solves the defaults beforehand")
+        ready = GettingReady(self, f"solving {what} (first use)")
+
+        def progress(rec: dict) -> None:
+            ready.update(f"iteration {rec['iteration']} (of at most {rec['max_iter']}), {rec['policy_changes']:,} "
+                         f"policy changes, {rec['wall_s']:.0f} s")
+            log.info(f"solving {what}: {ready.progress}")
+        try:
+            path = self._resolve(spec, progress)
+        finally:
+            ready.done()
+        log.warning(f"solved {what}: {path}")
+        return path
 
 
 class IdmDriverNode(DriverNode):

@@ -8,7 +8,9 @@ for the drivers of vehicles listed in ``human``.
 
 A participant that does not answer within ``answer_timeout_s`` (``startup_timeout_s`` for the first
 step) ends the run: the clock publishes a ``fault`` status naming it on ``/sim_clock/status`` and exits
-with code 20.  When the supervisor reports the end of the run, the clock exits with its code.
+with code 20.  A driver that says it is getting ready (``preparing`` on ``/<v>/driver_status``: solving its
+policy on first use) is not silent: step 0 waits for it up to ``prepare_timeout_s``, and the clock logs
+what it waits for.  When the supervisor reports the end of the run, the clock exits with its code.
 """
 from __future__ import annotations
 
@@ -57,6 +59,8 @@ class SimClock(Node):
         human = declare(self, "human", "", "comma-separated vehicles driven by a person (realtime: not awaited)")
         self.answer_timeout = declare(self, "answer_timeout_s", 3.0, "wall time a participant may take per step", 0.1, 600.0)
         self.startup_timeout = declare(self, "startup_timeout_s", 60.0, "wall time to wait for the first step", 1.0, 3600.0)
+        self.prepare_timeout = declare(self, "prepare_timeout_s", 900.0, "wall time step 0 waits for a driver that "
+                                       "says it is getting ready (solving its policy on first use)", 1.0, 86400.0)
         self.hold_start = declare(self, "hold_start_s", 2.0, "wall time step 0 is held so that observers "
                                   "(recorders, viewers, tests) are discovered before the run moves", 0.0, 60.0)
         self.t_max = declare(self, "t_max", 20.0, "simulated time limit, s (a safety net: the supervisor ends runs)", 0.1, 3600.0)
@@ -91,6 +95,11 @@ class SimClock(Node):
             # not awaited (the supervisor's status implies it), but the supervisor waits for it: for the blame
             self.create_subscription(AccelStamped, f"/{r}/accel", lambda m, r=r: self._on_accel(r, m), RELIABLE)
         self.create_subscription(DiagnosticArray, "/run/status", self._on_status, RELIABLE)
+        # node -> (what it is doing, progress, when it last said so, when it first did)
+        self.preparing: dict[str, tuple[str, str, float, float]] = {}
+        self.last_prepare_log = 0.0
+        for r in ROLES:
+            self.create_subscription(DiagnosticArray, f"/{r}/driver_status", self._on_driver_status, RELIABLE)
         self.awaited = {o.strip() for o in observers.split(",") if o.strip()}
         self.create_subscription(String, "/observers/ready", self._on_observer_ready, OBSERVERS)
         # a wall-clock timer: this node owns simulation time, so it must not wait on it
@@ -112,6 +121,35 @@ class SimClock(Node):
             self.started = max(self.started, time.monotonic() - self.hold_start + 1.0)
             self._publish()
             self._publish()
+
+    def _on_driver_status(self, d: DiagnosticArray) -> None:
+        state = status_state(d)
+        if not d.status or state not in ("preparing", "ready"):
+            return  # a person's driver reporting its fallback: not this clock's business
+        st, now = d.status[0], time.monotonic()
+        if state == "preparing":
+            progress = next((kv.value for kv in st.values if kv.key == "progress"), "")
+            first = self.preparing.get(st.name, (None, None, None, now))[3]
+            self.preparing[st.name] = (st.message, progress, now, first)
+        elif self.preparing.pop(st.name, None) is not None:
+            self.get_logger().info(f"{st.name} is ready")
+            self.waiting_since = max(self.waiting_since, now)  # a full startup_timeout_s from now to answer
+
+    def _hold_for_preparing(self, now: float) -> None:
+        """At step 0, keep waiting while a driver says it is getting ready (up to prepare_timeout_s), and say for
+        whom now and then; a driver that stopped saying so gets the ordinary startup_timeout_s from then."""
+        busy = {n: v for n, v in self.preparing.items() if now - v[2] < 5.0}
+        if not busy:
+            return
+        name, (message, progress, _, first) = min(busy.items(), key=lambda kv: kv[1][3])
+        if now - first > self.prepare_timeout:
+            self._fault(f"{name} was still getting ready after {now - first:.0f} s (prepare_timeout_s "
+                        f"{self.prepare_timeout:g}): {message}, {progress}", [name], {"missing": "ready"})
+            return
+        self.waiting_since = max(self.waiting_since, now)  # busy, not silent
+        if now - self.last_prepare_log > 5.0:
+            self.last_prepare_log = now
+            self.get_logger().warning(f"step 0 waits for {name}, which is getting ready: {message}: {progress}")
 
     def _on_accel(self, role: str, m: AccelStamped) -> None:
         self.accel_seen[role] = max(self.accel_seen[role], step_of(m.header.stamp, self.dt_ns))
@@ -172,6 +210,10 @@ class SimClock(Node):
             self.waiting_since = max(self.waiting_since, now)
         self.last_check = now
         self._try_advance()
+        if self.k == 0:
+            self._hold_for_preparing(now)
+            if self.exit_code is not None:
+                return
         waited = time.monotonic() - self.waiting_since
         limit = self.startup_timeout if self.k == 0 else self.answer_timeout
         if self.k == 0 and self.count_publishers("/clock") > 1:  # started together with another run
@@ -198,7 +240,7 @@ class SimClock(Node):
                               + [f"/{o} (/observers/ready)" for o in sorted(self.awaited)])
             self._fault(f"{names} stopped answering at t = {self.k * self.dt:.2f} s (no reply for {waited:.1f} s)",
                         nodes, {"missing": ",".join(missing)})
-        elif waited > 0.5 and time.monotonic() - self.last_repeat > 0.5:
+        elif time.monotonic() - max(self.last_tick, self.last_repeat) > 0.5:
             self.last_repeat = time.monotonic()
             self._publish()  # repeat the step while waiting (late joiners, lost best-effort subscribers)
 

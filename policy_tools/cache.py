@@ -1,0 +1,48 @@
+"""The one cache of solved policies and compiled kernels, whichever way a process starts.
+
+``make``, ``run_scenario.sh``, ``ros2 run``, a container and plain Python all use the same folder:
+``$LANE_CHANGE_CACHE`` if set, else ``$XDG_CACHE_HOME/lane_change_sim``, else
+``~/.cache/lane_change_sim``.  It holds ``policies/`` (default policies, solved on first use) and
+``numba/`` (the solver's and the look-up's compiled kernels: ``NUMBA_CACHE_DIR``, unless already set).
+Deleting the folder is always safe: everything in it is made again when needed.
+"""
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+
+def cache_root() -> Path:
+    """The cache folder (not created here)."""
+    if os.environ.get("LANE_CHANGE_CACHE"):
+        return Path(os.environ["LANE_CHANGE_CACHE"]).expanduser()
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg).expanduser() if xdg and Path(xdg).is_absolute() else Path.home() / ".cache") / "lane_change_sim"
+
+
+def policies_dir() -> Path:
+    """Where the default policies (and calibration / held-out solves) are cached."""
+    return cache_root() / "policies"
+
+
+def numba_dir() -> Path:
+    return cache_root() / "numba"
+
+
+def configure_numba() -> None:
+    """Point numba's on-disk cache at :func:`numba_dir` unless ``NUMBA_CACHE_DIR`` is set; call it before the
+    first ``@njit(cache=True)`` function is defined.  Where the folder cannot be created numba keeps its own
+    default (``__pycache__`` beside the sources), so an unwritable cache only costs compile time."""
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return
+    folder = numba_dir()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return
+    if not os.access(folder, os.W_OK):
+        return
+    os.environ["NUMBA_CACHE_DIR"] = str(folder)
+    if "numba" in sys.modules:  # imported before us: numba read its configuration already
+        sys.modules["numba"].config.reload_config()
