@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 from functools import lru_cache
 from pathlib import Path
@@ -17,7 +18,7 @@ from typing import TYPE_CHECKING, Any, Callable
 import numpy as np
 
 from . import __version__
-from .cache import policies_dir
+from .cache import policies_dir, writable
 from .data.interactions import ExtractSettings, tpm_samples
 from .data.tracks import DataError
 from .mdp import MDPConfig
@@ -151,6 +152,22 @@ def load_human_reference() -> dict[str, np.ndarray]:
     return {k: np.array([r[k] for r in ref["interactions"]], float) for k in ("gap", "thw")}
 
 
+#: re-derived numbers equal the shipped ones to this relative tolerance: the same data and code give the same
+#: numbers up to the last bits, which numpy/scipy versions may round differently (measured: 2e-12 relative)
+REDERIVE_RTOL = 1e-9
+
+
+def _same(a: Any, b: Any) -> bool:
+    """JSON-like values equal, floats within ``REDERIVE_RTOL``."""
+    if isinstance(a, float) or isinstance(b, float):
+        return isinstance(a, (int, float)) and isinstance(b, (int, float)) and math.isclose(a, b, rel_tol=REDERIVE_RTOL)
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    return a == b
+
+
 def check_defaults(data: Path | None = None) -> list[str]:
     """Re-derive the shipped TPMs; returns a list of differences (empty when they match)."""
     problems = []
@@ -159,7 +176,7 @@ def check_defaults(data: Path | None = None) -> list[str]:
         shipped = TPM.load(tpm_path(role))
         for name in ("counts", "probs", "n_nb"):
             a, b = getattr(fresh, name), getattr(shipped, name)
-            if a.shape != b.shape or not np.allclose(a, b, rtol=0, atol=1e-12):
+            if a.shape != b.shape or not np.allclose(a, b, rtol=REDERIVE_RTOL, atol=1e-12):
                 problems.append(f"{tpm_path(role).name}: array '{name}' differs from the re-derived TPM")
         if fresh.smoothing != shipped.smoothing:
             problems.append(f"{tpm_path(role).name}: smoothing {vars(shipped.smoothing)} differs from the re-derived "
@@ -168,7 +185,7 @@ def check_defaults(data: Path | None = None) -> list[str]:
         ss = {s["file"]: s["sha256"] for s in shipped.provenance.get("sources", [])}
         if fs != ss:
             problems.append(f"{tpm_path(role).name}: source files or their sha256 differ from the data folder")
-    if json.loads(HUMAN_REFERENCE.read_text())["interactions"] != derive_human_reference(data)["interactions"]:
+    if not _same(json.loads(HUMAN_REFERENCE.read_text())["interactions"], derive_human_reference(data)["interactions"]):
         problems.append(f"{HUMAN_REFERENCE.name}: differs from the re-derived human reference")
     return problems
 
@@ -204,6 +221,7 @@ def default_policy(role: str, character: str = "", progress: bool = True, on_ite
     """Path of the default policy for ``role`` (and driver character), solving and caching it if needed."""
     out = default_policy_file(role, character)
     if not out.is_file():
+        writable(out.parent)  # before the solve, not after it
         cfg = MDPConfig.load(config_path(role, character))
         solve_to_policy(cfg, TPM.load(tpm_path(role)), tpm_path(role), progress, on_iteration).save(out)
     return out
