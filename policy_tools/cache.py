@@ -26,6 +26,26 @@ def policies_dir() -> Path:
     return cache_root() / "policies"
 
 
+def writable(folder: Path) -> Path:
+    """``folder``, created if needed; a clear error naming where the cache comes from when it cannot be (a file
+    in the way, no permission), checked before any solve starts."""
+    in_cache = folder.resolve().is_relative_to(cache_root().resolve())
+    source = (f"LANE_CHANGE_CACHE={os.environ['LANE_CHANGE_CACHE']}" if os.environ.get("LANE_CHANGE_CACHE")
+              else "the cache folder") if in_cache else str(folder)
+    for p in (folder, *folder.parents):
+        if p.exists() and not p.is_dir():
+            raise NotADirectoryError(f"{source}: {p} is a file, not a folder"
+                                     + (" (the cache of solved policies: remove it, or set LANE_CHANGE_CACHE to a "
+                                        "folder)" if in_cache else ""))
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OSError(f"{source}: cannot create {folder} ({exc.strerror})") from None
+    if not os.access(folder, os.W_OK):
+        raise PermissionError(f"{source}: {folder} is not writable (set LANE_CHANGE_CACHE to a folder of yours)")
+    return folder
+
+
 def numba_dir() -> Path:
     return cache_root() / "numba"
 

@@ -84,6 +84,8 @@ def check_out_file(path: str | Path, option: str = "--out") -> Path:
     p = Path(path)
     if p.is_dir():
         raise OutputError(f"{option} {p}: is a folder; give a file name")
+    if str(path).endswith(("/", os.sep)):  # Path() drops the slash: 'newdir/' would become the file 'newdir'
+        raise OutputError(f"{option} {path}: ends with '/', which names a folder; give a file name")
     _no_file_above(p, option)
     return p
 

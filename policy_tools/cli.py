@@ -12,31 +12,26 @@ from .checks import check_out_file
 from .data.interactions import ExtractSettings
 from .data.tracks import DataError
 from .grid import Axis
-from .mdp import ConfigError, MDPConfig
+from .mdp import ConfigError, MDPConfig, SolveError
 from .execution import SCHEDULER_HELP, SchedulerError
 from .npzfile import ModelFileError
 from .tpm import DEFAULT_COND_AXES, DEFAULT_OUT_AX, DEFAULT_OUT_AY, TPM, Smoothing, check_size
+from .values import COUNT, Range, ValueCheckError, number, option, option_list, unique
+
+#: the ranges of the options (documented in each --help)
+FOLDS = Range(2, 1000, integer=True)
+WORKERS = Range(1, 1024, integer=True)
+PSEUDO_COUNTS = Range(0.0, 1e12)
 
 
 def _axis_arg(name: str):
     def parse(text: str) -> Axis:
         try:
             lo, hi, n = text.split(",")
-            return Axis(name, float(lo), float(hi), int(n))
+            return Axis.from_spec(name, [number(lo, "LO"), number(hi, "HI"), number(n, "N", COUNT)])
         except ValueError as exc:
             raise argparse.ArgumentTypeError(f"expected LO,HI,N for {name}, got {text!r} ({exc})") from None
     return parse
-
-
-def _positive(text: str) -> float:
-    """A float > 0 (argparse type)."""
-    try:
-        v = float(text)
-    except ValueError:
-        v = float("nan")
-    if not v > 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return v
 
 
 def _tpm_axes(a: argparse.Namespace) -> tuple[tuple[Axis, Axis, Axis], Axis, Axis]:
@@ -55,7 +50,7 @@ def _cmd_build_tpm(a: argparse.Namespace) -> int:
     check_out_file(a.out)
     cond, out_ax, out_ay = _tpm_axes(a)
     settings = ExtractSettings(smooth_window_s=a.smooth_window)
-    sm = None if a.cv_folds else Smoothing(kappa=a.kappa, kappa_nb=a.kappa_nb, sigma_bins=a.sigma_bins,
+    sm = None if a.cv_folds is not None else Smoothing(kappa=a.kappa, kappa_nb=a.kappa_nb, sigma_bins=a.sigma_bins,
                                            uniform_prior=a.uniform_prior)
     tpm = build_tpm_from(a.role, a.ngsim, a.commonroad, a.step, settings, sm, cond, out_ax, out_ay,
                          bags=a.bag, cv_folds=a.cv_folds)
@@ -92,9 +87,9 @@ def _cmd_validate_tpm(a: argparse.Namespace) -> int:
     from .sources import collect
     from .validation import TpmAxes, cross_validate, plot_calibration
 
-    for option, path in (("--json", a.json), ("--plot", a.plot)):
+    for name, path in (("--json", a.json), ("--plot", a.plot)):
         if path:
-            check_out_file(path, option)
+            check_out_file(path, name)
     cond, out_ax, out_ay = _tpm_axes(a)
     ngsim, commonroad, exclude, root = _sources(a)
     col = collect(ngsim, commonroad, ExtractSettings(), root, (), frozenset(exclude))
@@ -125,7 +120,7 @@ def _cmd_solve(a: argparse.Namespace) -> int:
 
     check_out_file(a.out)
     cfg = MDPConfig.load(a.config)
-    if a.max_iter:
+    if a.max_iter is not None:
         cfg.solver["max_iter"] = a.max_iter
     tpm = TPM.load(a.tpm)
     check_compatible(cfg, tpm, a.config, a.tpm)
@@ -145,27 +140,30 @@ def _cmd_solve(a: argparse.Namespace) -> int:
 
 
 def _cmd_inspect(a: argparse.Namespace) -> int:
-    import math
-
     from . import inspect as ins
     from .policy import Policy
 
-    bad = [v for v in a.at if not math.isfinite(v)]
-    if bad:
-        raise SystemExit(f"policy-tools inspect: --at {' '.join(map(str, a.at))}: every coordinate must be finite")
     if a.plot:
         check_out_file(a.plot, "--plot")
     kind = ins.file_kind(a.file)
+    names = ("X_REL", "Y_REL", "VX_REL", "VY_REL", "V_INT")
     if kind == "tpm":
         t = TPM.load(a.file)
         print(ins.describe_tpm(t))
+        fixed = list(enumerate(t.cond_axes))
         if a.plot:
             ins.plot_tpm(t, a.plot, tuple(a.at[:3]))
     else:
         p = Policy.load(a.file)
         print(ins.describe_policy(p))
+        fixed = [(i, p.cfg.state_axes[i]) for i in (1, 3, 4)]
         if a.plot:
             ins.plot_policy(p, a.plot, a.at[1], a.at[3], a.at[4])
+    for i, ax in fixed:  # the slice is drawn at the grid's edge for a state outside it: say so
+        if a.plot and not ax.lo <= a.at[i] <= ax.hi:
+            edge = min(max(a.at[i], ax.lo), ax.hi)
+            print(f"note: --at {names[i]}={a.at[i]:g} is outside the grid [{ax.lo:g}, {ax.hi:g}] of {a.file}: the "
+                  f"slice is drawn at {names[i]}={edge:g}, the nearest edge", file=sys.stderr)
     if a.plot:
         print(f"wrote {a.plot}")
     return 0
@@ -205,6 +203,7 @@ def _prepare_items(items: list[str]) -> list[tuple[str, str]]:
 
 
 def _cmd_prepare(a: argparse.Namespace) -> int:
+    from .cache import writable
     from .defaults import resolve_policy, unsolved_policy
     from .policy import load_policy
 
@@ -212,6 +211,7 @@ def _cmd_prepare(a: argparse.Namespace) -> int:
         what = f"the {role.upper()} policy" + (f" {spec!r}" if spec else " (default)")
         pending = unsolved_policy(role, spec)
         if pending is not None:
+            writable(pending.parent)
             print(f"policy-tools prepare: {what} is not solved yet (first use): solving it now into {pending.parent} "
                   "(about 10-30 s on 2 cores, once)", file=sys.stderr, flush=True)
         path = resolve_policy(role, spec, progress=not a.quiet)
@@ -230,12 +230,26 @@ def _cmd_evaluate(a: argparse.Namespace) -> int:
     return run_evaluate(a)
 
 
-def _floats(text: str, option: str) -> list[float]:
+def _weights(text: str) -> dict[str, float]:
+    """--weights name=value,...: every name a weight of the MDPs, each once, every value finite."""
+    from .mdp import LCV_WEIGHTS, LKV_WEIGHTS
+
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    names = [t.partition("=")[0].strip() for t in items]
     try:
-        return [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise SystemExit(f"policy-tools: {option} {text!r}: expected comma-separated numbers "
-                         f"(a leading minus needs {option}=-0.01,0)") from None
+        unique(names, "--weights", LKV_WEIGHTS + LCV_WEIGHTS)
+    except ValueCheckError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--weights: ")) from None
+    out = {}
+    for item, name in zip(items, names):
+        _, eq, value = item.partition("=")
+        if not eq:
+            raise argparse.ArgumentTypeError(f"{item!r}: expected name=value")
+        try:
+            out[name] = number(value, name)
+        except ValueCheckError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+    return out
 
 
 def _cmd_sweep(a: argparse.Namespace) -> int:
@@ -243,21 +257,10 @@ def _cmd_sweep(a: argparse.Namespace) -> int:
     from .execution import check_scheduler
     from .zoo import is_zoo_folder, sweep
 
-    roles = [r.strip() for r in a.role.split(",")]
-    bad = [r for r in roles if r not in ("lkv", "lcv")]
-    if bad:
-        raise SystemExit(f"policy-tools sweep: --role {a.role!r}: roles are lkv and lcv")
-    weights = {}
-    for item in filter(None, (a.weights or "").split(",")):
-        k, _, v = item.partition("=")
-        weights[k.strip()] = _floats(v, f"--weights {k}")[0] if v else None
-        if weights[k.strip()] is None:
-            raise SystemExit(f"policy-tools sweep: --weights {item!r}: expected name=value")
     check_scheduler(a.scheduler)
     check_out_folder(a.out, resumable=is_zoo_folder)
-    chars = {"lkv": _floats(a.alpha_agg, "--alpha-agg") if a.alpha_agg else [],
-             "lcv": _floats(a.beta_agg, "--beta-agg") if a.beta_agg else []}
-    entries = sweep(roles, chars, weights, a.out, a.scheduler, a.workers or None, progress=not a.quiet,
+    chars = {"lkv": a.alpha_agg or [], "lcv": a.beta_agg or []}
+    entries = sweep(a.role, chars, a.weights or {}, a.out, a.scheduler, a.workers, progress=not a.quiet,
                     configs={"lkv": a.lkv_config, "lcv": a.lcv_config})
     print(f"{a.out}/index.json: {len(entries)} policies")
     for e in entries:
@@ -297,8 +300,8 @@ def parser() -> argparse.ArgumentParser:
                            help="bags recorded by this simulator's mcap_recorder (e.g. human-driven runs)")
 
     def tpm_axes(q: argparse.ArgumentParser) -> None:
-        q.add_argument("--step", type=_positive, default=0.5,
-                       help="time step of the MDP the TPM is for, s (default 0.5)")
+        q.add_argument("--step", type=option(Range(0.0, 10.0, lo_open=True)), default=0.5,
+                       help="time step of the MDP the TPM is for, s, in (0, 10] (default 0.5)")
         q.add_argument("--x-rel", type=_axis_arg("x_rel"), default=DEFAULT_COND_AXES[0], metavar="LO,HI,N",
                        help="X_rel bin centres, m (default -30,50,17; a negative LO needs --x-rel=LO,HI,N)")
         q.add_argument("--y-rel", type=_axis_arg("y_rel"), default=DEFAULT_COND_AXES[1], metavar="LO,HI,N",
@@ -318,16 +321,21 @@ def parser() -> argparse.ArgumentParser:
     sources(b)
     b.add_argument("--out", required=True, help="TPM file to write (.npz)")
     tpm_axes(b)
-    b.add_argument("--kappa", type=float, default=Smoothing.kappa, help="pseudo-counts pulling a bin to its neighbourhood")
-    b.add_argument("--kappa-nb", type=float, default=Smoothing.kappa_nb, help="pseudo-counts pulling a neighbourhood to the pooled data")
-    b.add_argument("--sigma-bins", type=float, default=Smoothing.sigma_bins, help="neighbourhood Gaussian width, in bins")
-    b.add_argument("--uniform-prior", type=float, default=Smoothing.uniform_prior,
-                   help="pseudo-counts spread over all outcomes (0: never-seen accelerations keep probability 0)")
-    b.add_argument("--cv-folds", type=int, default=0, metavar="K",
-                   help="choose the smoothing by grouped K-fold cross-validation (as the shipped TPMs) instead of "
-                        "the --kappa ... options")
-    b.add_argument("--smooth-window", type=float, default=ExtractSettings.smooth_window_s,
-                   help="Savitzky-Golay window for speeds and accelerations, s (default 1.5)")
+    b.add_argument("--kappa", type=option(PSEUDO_COUNTS), default=Smoothing.kappa,
+                   help="pseudo-counts pulling a bin to its neighbourhood, in [0, 1e12]")
+    b.add_argument("--kappa-nb", type=option(PSEUDO_COUNTS), default=Smoothing.kappa_nb,
+                   help="pseudo-counts pulling a neighbourhood to the pooled data, in [0, 1e12]")
+    b.add_argument("--sigma-bins", type=option(Range(0.0, 100.0)), default=Smoothing.sigma_bins,
+                   help="neighbourhood Gaussian width, in bins, in [0, 100] (0: the bin alone)")
+    b.add_argument("--uniform-prior", type=option(Range(0.0, 1e12)), default=Smoothing.uniform_prior,
+                   help="pseudo-counts spread over all outcomes, in [0, 1e12] (0: never-seen accelerations keep "
+                        "probability 0)")
+    b.add_argument("--cv-folds", type=option(FOLDS), default=None, metavar="K",
+                   help="choose the smoothing by grouped K-fold cross-validation (K >= 2, as the shipped TPMs) instead "
+                        "of the --kappa ... options")
+    b.add_argument("--smooth-window", type=option(Range(0.0, 30.0, lo_open=True)),
+                   default=ExtractSettings.smooth_window_s,
+                   help="Savitzky-Golay window for speeds and accelerations, s, in (0, 30] (default 1.5)")
     b.set_defaults(func=_cmd_build_tpm)
 
     v = sub.add_parser("validate-tpm", help="held-out (grouped K-fold) log-likelihood of TPMs against baselines",
@@ -337,7 +345,7 @@ def parser() -> argparse.ArgumentParser:
                                    "smoothing of a grid (the best is the one the shipped TPMs use).")
     v.add_argument("--role", choices=("lkv", "lcv"), required=True, help="whose model (see build-tpm)")
     sources(v, bags=False, default="; default: the shipped TPMs' sources in $LANE_CHANGE_DATA or ../shared/data")
-    v.add_argument("--folds", type=int, default=5, help="number of grouped folds (default 5)")
+    v.add_argument("--folds", type=option(FOLDS), default=5, help="number of grouped folds, >= 2 (default 5)")
     v.add_argument("--plot", metavar="PNG", help="write a calibration figure (predicted vs observed probability)")
     v.add_argument("--json", metavar="FILE", help="write every score as JSON")
     tpm_axes(v)
@@ -348,7 +356,8 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--config", required=True, help="MDP configuration (YAML: role, dt, gamma, grid, actions, weights)")
     s.add_argument("--tpm", required=True, help="TPM file of the same role")
     s.add_argument("--out", required=True, help="policy file to write (.npz)")
-    s.add_argument("--max-iter", type=int, default=0, help="policy-iteration limit (default: the config's, else 50)")
+    s.add_argument("--max-iter", type=option(Range(1, 100_000, integer=True)), default=None,
+                   help="policy-iteration limit, >= 1 (default: the config's, else 50)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_solve)
 
@@ -356,7 +365,7 @@ def parser() -> argparse.ArgumentParser:
     i.add_argument("file", help="TPM or policy file")
     i.add_argument("--plot", metavar="PNG", help="write a plot: a TPM's distribution (like the paper's Fig. 4) "
                                                  "or a policy over X_rel x vX_rel")
-    i.add_argument("--at", type=float, nargs=5, default=[6.0, 2.5, 0.0, 0.0, 0.0],
+    i.add_argument("--at", type=option(Range()), nargs=5, default=[6.0, 2.5, 0.0, 0.0, 0.0],
                    metavar=("X_REL", "Y_REL", "VX_REL", "VY_REL", "V_INT"),
                    help="state of the slice: a TPM uses the first three, a policy fixes Y_REL, VY_REL and V_INT "
                         "(default 6 2.5 0 0 0, the paper's Fig. 4 state)")
@@ -383,16 +392,21 @@ def parser() -> argparse.ArgumentParser:
                        description="Solve the default MDP of each role for every value of its character weight; each "
                                    "policy is named by the hash of its MDP and TPM, so finished ones are never solved "
                                    "again; ZOO/index.json lists them.  Select one with sdp:ZOO@alpha_agg=0.01.")
-    w.add_argument("--role", default="lkv,lcv", help="comma-separated roles (default lkv,lcv)")
-    w.add_argument("--alpha-agg", default="", help="LKV character weights, e.g. --alpha-agg=-0.02,-0.01,0,0.01,0.02")
-    w.add_argument("--beta-agg", default="", help="LCV character weights, e.g. --beta-agg=-0.02,-0.01,0,0.01,0.02")
-    w.add_argument("--weights", default="", help="other weights for every policy, e.g. alpha_comf=0.1,beta_comf_x=0.1")
+    w.add_argument("--role", type=option_list(known=("lkv", "lcv")), default=["lkv", "lcv"],
+                   help="comma-separated roles (default lkv,lcv)")
+    w.add_argument("--alpha-agg", type=option_list(Range()), default=None,
+                   help="LKV character weights, e.g. --alpha-agg=-0.02,-0.01,0,0.01,0.02 (each once)")
+    w.add_argument("--beta-agg", type=option_list(Range()), default=None,
+                   help="LCV character weights, e.g. --beta-agg=-0.02,-0.01,0,0.01,0.02 (each once)")
+    w.add_argument("--weights", type=_weights, default=None,
+                   help="other weights for every policy, e.g. alpha_comf=0.1,beta_comf_x=0.1 (names of the MDPs' weights)")
     w.add_argument("--out", type=Path, required=True,
                    help="the zoo folder: new, empty, or a zoo of an earlier sweep (resumed)")
     w.add_argument("--lkv-config", type=Path, help="the LKV's base MDP configuration (default: the shipped lkv.yaml)")
     w.add_argument("--lcv-config", type=Path, help="the LCV's base MDP configuration (default: the shipped lcv.yaml)")
     w.add_argument("--scheduler", default=None, help=SCHEDULER_HELP)
-    w.add_argument("--workers", type=int, default=0, help="processes of the local pool or LocalCluster (default: 2)")
+    w.add_argument("--workers", type=option(WORKERS), default=None,
+                   help="processes of the local pool or LocalCluster, >= 1 (default: 2)")
     w.add_argument("--quiet", action="store_true", help="no progress bar")
     w.set_defaults(func=_cmd_sweep)
 
@@ -418,7 +432,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
     try:
         return int(args.func(args) or 0)
-    except (DataError, ConfigError, ModelFileError, FileNotFoundError, SchedulerError, ValueError, OSError) as exc:
+    except (DataError, ConfigError, ModelFileError, FileNotFoundError, SchedulerError, ValueError, OSError,
+            SolveError) as exc:
         if args.debug:
             raise
         print(f"policy-tools {args.command}: error: {exc}", file=sys.stderr)

@@ -22,6 +22,8 @@ class Axis:
     n: int
 
     def __post_init__(self) -> None:
+        if not (np.isfinite(self.lo) and np.isfinite(self.hi)):
+            raise ValueError(f"axis {self.name!r}: lo and hi must be finite, got [{self.lo}, {self.hi}]")
         if self.n < 1:
             raise ValueError(f"axis {self.name!r}: n must be >= 1, got {self.n}")
         if self.n > 1 and not self.hi > self.lo:
@@ -45,10 +47,11 @@ class Axis:
         """Build from ``[lo, hi, n]`` (the form used in config files)."""
         if not (isinstance(spec, (list, tuple)) and len(spec) == 3):
             raise ValueError(f"axis {name!r}: expected [lo, hi, n], got {spec!r}")
+        from .values import Range, number
+
         lo, hi, n = spec
-        if not float(n).is_integer():
-            raise ValueError(f"axis {name!r}: n must be an integer, got {n!r}")
-        return cls(name, float(lo), float(hi), int(n))
+        return cls(name, number(lo, f"axis {name!r} lo"), number(hi, f"axis {name!r} hi"),
+                   number(n, f"axis {name!r} n", Range(1, 10**7, integer=True)))
 
 
 def linear_weights(axis: Axis, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

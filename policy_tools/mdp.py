@@ -24,6 +24,7 @@ import numpy as np
 import yaml
 
 from .grid import Axis
+from .values import Range, number
 
 ROLES = ("lkv", "lcv")
 STATE_NAMES = ("x_rel", "y_rel", "vx_rel", "vy_rel", "v_int")
@@ -32,8 +33,25 @@ LKV_WEIGHTS = ("alpha_safe_x", "alpha_safe_y", "alpha_comf", "alpha_int", "alpha
 LCV_WEIGHTS = ("beta_safe_x", "beta_safe_y", "beta_comf_x", "beta_comf_y", "beta_int", "beta_lc", "beta_agg")
 
 
+#: the weights' ranges (by the part of the name after alpha_ / beta_): a safety weight must be > 0 (it sits
+#: under the square root of eq. 6 / 11), comfort, intention and lane-change weights >= 0 (a negative one
+#: would reward jerk or speeding), the character weight of either sign; all at most 1e6, so that no stage
+#: cost overflows and policy iteration stays well conditioned
+WEIGHT_RANGES = {"safe_x": Range(0.0, 1e6, lo_open=True), "safe_y": Range(0.0, 1e6, lo_open=True),
+                 "comf": Range(0.0, 1e6), "comf_x": Range(0.0, 1e6), "comf_y": Range(0.0, 1e6), "int": Range(0.0, 1e6),
+                 "lc": Range(0.0, 1e6), "agg": Range(-1e6, 1e6)}
+#: the config's ``solver:`` options and their ranges (policy_tools.solver)
+SOLVER_OPTIONS = {"eval_rtol": Range(0.0, 0.1, lo_open=True), "inexact_factor": Range(0.0, 1.0, lo_open=True),
+                  "init_eval_rtol": Range(0.0, 1.0, lo_open=True), "tie_tol": Range(0.0, 1.0),
+                  "max_iter": Range(1, 100_000, integer=True), "eval_maxiter": Range(1, 1_000_000, integer=True)}
+
+
 class ConfigError(ValueError):
     """An MDP configuration with a missing, unknown or out-of-range field."""
+
+
+class SolveError(RuntimeError):
+    """A solve that cannot go on (its numbers stopped being finite): it stops and says why."""
 
 
 @dataclass(frozen=True)
@@ -83,10 +101,20 @@ class MDPConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], source: str = "<config>") -> "MDPConfig":
+        """Every field checked (kind, finiteness, range) before anything is solved, the message naming
+        ``source`` (the file) and the field."""
         def need(key: str, where: dict[str, Any] = d, prefix: str = "") -> Any:
+            if not isinstance(where, dict):
+                raise ConfigError(f"{source}: field '{prefix.rstrip('.')}' must be a mapping, got {where!r}")
             if key not in where:
                 raise ConfigError(f"{source}: missing field '{prefix}{key}'")
             return where[key]
+
+        def num(value: Any, field: str, rng: Range) -> float:
+            try:
+                return number(value, f"field '{field}'", rng, source)
+            except ValueError as exc:
+                raise ConfigError(str(exc)) from None
 
         known = {"name", "role", "dt", "gamma", "grid", "actions", "weights", "safety_eps", "solver"}
         unknown = set(d) - known
@@ -95,37 +123,38 @@ class MDPConfig:
         role = need("role")
         if role not in ROLES:
             raise ConfigError(f"{source}: field 'role' must be one of {ROLES}, got {role!r}")
-        dt = float(need("dt"))
-        if not 0.0 < dt <= 2.0:
-            raise ConfigError(f"{source}: field 'dt' must be in (0, 2] s, got {dt}")
-        gamma = float(need("gamma"))
-        if not 0.0 < gamma < 1.0:
-            raise ConfigError(f"{source}: field 'gamma' must be in (0, 1), got {gamma}")
+        dt = num(need("dt"), "dt", Range(0.0, 2.0, lo_open=True))
+        gamma = num(need("gamma"), "gamma", Range(0.0, 1.0, lo_open=True, hi_open=True))
         grid = need("grid")
+        acts = need("actions")
+        if role == "lcv" and isinstance(acts, dict) and "ay" not in acts:
+            raise ConfigError(f"{source}: missing field 'actions.ay' (the LCV chooses a_Y)")
         try:
             axes = tuple(Axis.from_spec(n, need(n, grid, "grid.")) for n in STATE_NAMES)
-            acts = need("actions")
             ax = Axis.from_spec("ax", need("ax", acts, "actions."))
             ay = Axis.from_spec("ay", acts["ay"]) if role == "lcv" else Axis("ay", 0.0, 0.0, 1)
         except ValueError as exc:
             if isinstance(exc, ConfigError):
                 raise
             raise ConfigError(f"{source}: {exc}") from None
-        if role == "lcv" and "ay" not in acts:
-            raise ConfigError(f"{source}: missing field 'actions.ay' (the LCV chooses a_Y)")
         names = LKV_WEIGHTS if role == "lkv" else LCV_WEIGHTS
         weights_in = need("weights")
+        if not isinstance(weights_in, dict):
+            raise ConfigError(f"{source}: field 'weights' must be a mapping, got {weights_in!r}")
         extra = set(weights_in) - set(names)
         if extra:
             raise ConfigError(f"{source}: unknown weight(s) {sorted(extra)} for role {role} (expected {names})")
-        weights = {n: float(need(n, weights_in, "weights.")) for n in names}
-        for n in names[:2]:
-            if weights[n] <= 0:
-                raise ConfigError(f"{source}: weight '{n}' must be > 0, got {weights[n]}")
-        eps = float(d.get("safety_eps", 0.05))
-        if eps <= 0:
-            raise ConfigError(f"{source}: field 'safety_eps' must be > 0 (keeps the safety cost finite), got {eps}")
-        return cls(role, dt, gamma, axes, ax, ay, weights, eps, str(d.get("name", "")), dict(d.get("solver", {})))
+        weights = {n: num(need(n, weights_in, "weights."), f"weights.{n}", WEIGHT_RANGES[n[n.index("_") + 1:]])
+                   for n in names}
+        eps = num(d.get("safety_eps", 0.05), "safety_eps", Range(0.0, 1e6, lo_open=True))
+        solver = d.get("solver") or {}
+        if not isinstance(solver, dict):
+            raise ConfigError(f"{source}: field 'solver' must be a mapping, got {solver!r}")
+        bad = set(solver) - set(SOLVER_OPTIONS)
+        if bad:
+            raise ConfigError(f"{source}: unknown solver option(s) {sorted(bad)} (expected {sorted(SOLVER_OPTIONS)})")
+        solver = {k: num(v, f"solver.{k}", SOLVER_OPTIONS[k]) for k, v in solver.items()}
+        return cls(role, dt, gamma, axes, ax, ay, weights, eps, str(d.get("name", "")), solver)
 
     @classmethod
     def load(cls, path: str | Path) -> "MDPConfig":
@@ -134,6 +163,10 @@ class MDPConfig:
             d = yaml.safe_load(path.read_text())
         except FileNotFoundError:
             raise ConfigError(f"{path}: no such MDP config file") from None
+        except IsADirectoryError:
+            raise ConfigError(f"{path}: is a folder, not an MDP config file") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"{path}: not a text file (an MDP config is YAML)") from None
         except yaml.YAMLError as exc:
             raise ConfigError(f"{path}: not valid YAML ({exc})") from None
         if not isinstance(d, dict):

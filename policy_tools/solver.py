@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from .checks import require_memory
 from .grid import linear_weights
-from .mdp import ConfigError, MDPConfig, action_cost, next_state, state_cost
+from .mdp import ConfigError, MDPConfig, SolveError, action_cost, next_state, state_cost
 from .tpm import TPM
 
 
@@ -591,6 +591,7 @@ def bicgstab(apply: Callable[[np.ndarray, np.ndarray], None], b: np.ndarray, x: 
     r[:] = b
     daxpy(v, r, a=-1.0)  # r = b - A x
     res = float(dnrm2(r)) / bnorm
+    _finite(res, 0)
     if res <= rtol:
         return 0, res
     rt[:] = r
@@ -616,6 +617,7 @@ def bicgstab(apply: Callable[[np.ndarray, np.ndarray], None], b: np.ndarray, x: 
         daxpy(r, x, a=omega)
         daxpy(t, r, a=-omega)
         res = float(dnrm2(r)) / bnorm
+        _finite(res, it)
         if res <= rtol or it == maxiter:
             return it, res
         rho_new = float(ddot(rt, r))
@@ -625,6 +627,12 @@ def bicgstab(apply: Callable[[np.ndarray, np.ndarray], None], b: np.ndarray, x: 
         dscal(beta, p)
         daxpy(r, p)
     return maxiter, res
+
+
+def _finite(res: float, it: int) -> None:
+    if not math.isfinite(res):
+        raise SolveError(f"policy evaluation diverged at BiCGSTAB iteration {it} (residual {res}): the stage costs "
+                         "or values are not finite numbers; check the MDP's weights")
 
 
 @dataclass

@@ -48,9 +48,10 @@ class Smoothing:
     uniform_prior: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("kappa", "kappa_nb", "sigma_bins", "uniform_prior"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"smoothing field '{name}' must be >= 0, got {getattr(self, name)}")
+        from .values import Range, number
+
+        for name, hi in (("kappa", 1e12), ("kappa_nb", 1e12), ("sigma_bins", 100.0), ("uniform_prior", 1e12)):
+            number(getattr(self, name), f"smoothing field '{name}'", Range(0.0, hi))
 
 
 @dataclass(frozen=True)
@@ -230,4 +231,6 @@ def smooth(counts: np.ndarray, s: Smoothing) -> tuple[np.ndarray, np.ndarray]:
     p = (flat + s.kappa * q_nb) / np.maximum(N + s.kappa, 1e-300)
     p = np.where(N + s.kappa > 0, p, q_nb)
     p /= p.sum(axis=-1, keepdims=True)
+    if not (np.isfinite(p).all() and np.allclose(p.sum(axis=-1), 1.0)):  # an invariant, not a user error
+        raise ValueError(f"smoothing {vars(s)} gave probabilities that are not finite or do not sum to 1")
     return p.reshape(counts.shape), N_nb[..., 0]

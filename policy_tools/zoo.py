@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from . import __version__
+from .cache import writable
 from .execution import executor
 from .mdp import MDPConfig
 from .npzfile import sha256_of
@@ -66,7 +67,7 @@ def solve_many(jobs: list[Job], folder: Path, scheduler: str | None = None, work
 
     from .defaults import tpm_digest
 
-    folder.mkdir(parents=True, exist_ok=True)
+    writable(folder)
     digests = {id(j.tpm): tpm_digest(j.tpm) for j in jobs}
     paths = [folder / f"{j.cfg.name or j.cfg.role}-{policy_key(j.cfg, digests[id(j.tpm)])}.npz" for j in jobs]
     todo, seen = [], set()
@@ -122,17 +123,26 @@ def sweep(roles: list[str], characters: dict[str, list[float]], weights: dict[st
     from .defaults import config_path, tpm_path
     from .solver import check_compatible, check_memory
 
+    dropped = [r for r, values in characters.items() if values and r not in roles]
+    if dropped:  # given, but for a role that is not swept: refused rather than ignored
+        raise ValueError(f"--{CHARACTER[dropped[0]].replace('_', '-')} is for the {dropped[0].upper()}, which --role "
+                         f"{','.join(roles)} does not sweep")
     jobs = []
+    used: set[str] = set()
     for role in roles:
         cfg_file = (configs or {}).get(role) or config_path(role)
         base = MDPConfig.load(cfg_file)
         own = {k: v for k, v in weights.items() if k in base.weights}
+        used |= set(own)
         tpm = TPM.load(tpm_path(role))
         check_compatible(base, tpm, str(cfg_file), str(tpm_path(role)))
         check_memory(base, tpm, str(cfg_file))
         for w in characters.get(role) or [base.weights[CHARACTER[role]]]:
             cfg = base.with_weights(**own, **{CHARACTER[role]: w})
             jobs.append(Job(MDPConfig.from_dict({**cfg.to_dict(), "name": role}), tpm, tpm_path(role)))
+    unused = sorted(set(weights) - used)
+    if unused:
+        raise ValueError(f"--weights {', '.join(unused)}: no MDP of --role {','.join(roles)} has this weight")
     solve_many(jobs, folder, scheduler, workers, progress)
     return write_index(folder)
 

@@ -19,7 +19,7 @@ TOOLS = Path(sys.executable).parent / "policy-tools"
 @pytest.mark.parametrize("args, message", [
     (["--seed"], "--seed needs a value"),
     (["--seed", "--out", "x"], "--seed needs a value"),
-    (["--seed", "-3"], "--seed must be a non-negative integer, got '-3'"),
+    (["--seed", "-3"], "--seed must be an integer in [0, 4294967295], got '-3'"),
     (["--only", "foo"], "--only takes core, lkv, lcv (comma-separated) or all, got 'foo'"),
     (["--only", ","], "--only takes core, lkv, lcv (comma-separated) or all, got ','"),
     (["--lkv", "idm", "--lkv-policy", "aggressive"], "--lkv-policy is for an SDP LKV, but --lkv is idm"),
@@ -35,14 +35,14 @@ def test_run_scenario_usage_errors(tmp_path, args, message):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["evaluate", "--runs", "0", "--out", "{tmp}/e"], "--runs must be at least 1, got 0"),
-    (["evaluate", "--runs", "-1", "--out", "{tmp}/e"], "--runs must be at least 1, got -1"),
+    (["evaluate", "--runs", "0", "--out", "{tmp}/e"], "argument --runs: expected an integer >= 1, got '0'"),
+    (["evaluate", "--runs", "-1", "--out", "{tmp}/e"], "argument --runs: expected an integer >= 1, got '-1'"),
     (["evaluate", "--pairs", "gt/idm", "--out", "{tmp}/e"], "pair 'gt/idm' is not LKV/LCV"),
     (["inspect", "{tmp}/none.npz"], "none.npz"),
-    (["inspect", "{model}", "--at", "0", "nan", "0", "0", "0"], "every coordinate must be finite"),
-    (["validate-tpm", "--role", "lkv", "--folds", "1"], "--folds must be at least 2, got 1"),
+    (["inspect", "{model}", "--at", "0", "nan", "0", "0", "0"], "argument --at: expected a finite number, got 'nan'"),
+    (["validate-tpm", "--role", "lkv", "--folds", "1"], "argument --folds: expected an integer in [2, 1000], got '1'"),
     (["evaluate", "--pairs", "sdp:{tmp}@alpha_agg=0/gt", "--runs", "2", "--out", "{tmp}/e"], "index.json does not exist"),
-    (["sweep", "--alpha-agg", "x", "--out", "{tmp}/z"], "--alpha-agg 'x': expected comma-separated numbers"),
+    (["sweep", "--alpha-agg", "x", "--out", "{tmp}/z"], "argument --alpha-agg: 'x': item 'x' is not a finite number"),
     (["sweep", "--alpha-agg=0", "--out", "{tmp}/z", "--scheduler", "tcp://127.0.0.1"], "give the port too"),
 ])
 def test_policy_tools_errors(tmp_path, data_dir, args, message):
@@ -78,8 +78,9 @@ TPM_FILE = REPO / "policy_tools/models/lkv_tpm.npz"
 
 @pytest.mark.parametrize("args, messages", [
     # 1. --runs: not an integer, and an integer whose results could not be held
-    (["evaluate", "--runs", "1e20", "--out", "{tmp}/e"], ["argument --runs: invalid int value: '1e20'"]),
-    (["evaluate", "--runs", "x", "--out", "{tmp}/e"], ["argument --runs: invalid int value: 'x'"]),
+    (["evaluate", "--runs", "1e20", "--out", "{tmp}/e"], ["--runs 100000000000000000000: 800,000,000,000,000,000,000 runs",
+                                                         "over the memory budget"]),
+    (["evaluate", "--runs", "x", "--out", "{tmp}/e"], ["argument --runs: expected an integer >= 1, got 'x'"]),
     (["evaluate", "--runs", str(10**20), "--pairs", "idm/gt", "--out", "{tmp}/e"],
      [f"--runs {10**20}: 200,000,000,000,000,000,000 runs (1 pairs x 2 conditions)", "over the memory budget of"]),
     # 5. --out: a non-empty folder (only a sweep resumes in its own zoo), a file, a path under a file
@@ -104,9 +105,9 @@ TPM_FILE = REPO / "policy_tools/models/lkv_tpm.npz"
     # 8. steps that are not multiples of the step, or not steps
     (["evaluate", "--decision-dt", "0.07", "--runs", "1", "--out", "{tmp}/e"],
      ["--decision-dt (0.07) must be a multiple of --dt (0.05)"]),
-    (["evaluate", "--dt", "0.2", "--runs", "1", "--out", "{tmp}/e"], ["--dt must be in [0.01, 0.05] s, got 0.2"]),
+    (["evaluate", "--dt", "0.2", "--runs", "1", "--out", "{tmp}/e"], ["argument --dt: expected a finite number in [0.01, 0.05], got '0.2'"]),
     (["build-tpm", "--role", "lkv", "--ngsim", "{tmp}/none.csv", "--step", "0", "--out", "{tmp}/t.npz"],
-     ["argument --step: expected a number > 0, got '0'"]),
+     ["argument --step: expected a finite number in (0, 10], got '0'"]),
 ])
 def test_policy_tools_refuses_before_writing(tmp_path, args, messages):
     (tmp_path / "afile").write_text("not a folder")
@@ -373,3 +374,159 @@ def test_a_foreign_mcap_is_not_reindexed_and_a_killed_bag_is(tmp_path):
     r = subprocess.run([str(BAG_TOOLS), "reindex", str(bag)], capture_output=True, text=True, timeout=120)
     _expect(r, 2, f"{f.name}.unindexed exists already (reindexed before)")
     assert _tree(tmp_path) == before
+
+
+# ---- numbers: one check (policy_tools.values) for options, config fields, node parameters and the environment:
+# finite, of its kind, in its range; the message names the option or field, the file, the value and the range ----
+
+BAG_PLAYER = Path(sys.executable).parent / "bag_player"
+SIM_CLOCK = Path(sys.executable).parent / "sim_clock"
+
+
+@pytest.mark.parametrize("args, message", [
+    # each of these started a solve that never ended, or wrote a meaningless file with exit 0
+    (["calibrate", "--role", "lkv", "--comfort", "nan", "--out", "{tmp}/c"],
+     "argument --comfort: 'nan': item 'nan' is not a finite number in [0, 1e+06]"),
+    (["calibrate", "--role", "lkv", "--safety-scale", "inf", "--out", "{tmp}/c"],
+     "argument --safety-scale: 'inf': item 'inf' is not a finite number in [1e-06, 1e+06]"),
+    (["sweep", "--alpha-agg=nan", "--role", "lkv", "--out", "{tmp}/z"],
+     "argument --alpha-agg: 'nan': item 'nan' is not a finite number"),
+    (["sweep", "--alpha-agg=1e308", "--role", "lkv", "--out", "{tmp}/z"],
+     "field 'weights.alpha_agg' is 1e+308: expected a finite number in [-1e+06, 1e+06]"),
+    (["solve", "--config", str(CFG), "--tpm", str(TPM_FILE), "--max-iter", "-3", "--out", "{tmp}/p.npz"],
+     "argument --max-iter: expected an integer in [1, 100000], got '-3'"),
+    (["build-tpm", "--role", "lkv", "--kappa", "inf", "--out", "{tmp}/t.npz"],
+     "argument --kappa: expected a finite number in [0, 1e+12], got 'inf'"),
+    (["build-tpm", "--role", "lkv", "--kappa", "nan", "--out", "{tmp}/t.npz"],
+     "argument --kappa: expected a finite number in [0, 1e+12], got 'nan'"),
+    (["build-tpm", "--role", "lkv", "--smooth-window", "0", "--out", "{tmp}/t.npz"],
+     "argument --smooth-window: expected a finite number in (0, 30], got '0'"),
+    (["build-tpm", "--role", "lkv", "--smooth-window=-5", "--out", "{tmp}/t.npz"],
+     "argument --smooth-window: expected a finite number in (0, 30], got '-5'"),
+    (["evaluate", "--seed", "-5", "--out", "{tmp}/e"], "argument --seed: expected an integer in [0, 4294967295], got '-5'"),
+    (["evaluate", "--runs", "2.5", "--out", "{tmp}/e"], "argument --runs: expected an integer >= 1, got '2.5'"),
+    (["evaluate", "--workers", "0", "--runs", "2", "--out", "{tmp}/e"], "argument --workers"),
+])
+def test_every_number_is_checked_before_any_work(tmp_path, args, message):
+    r = _tools(*(a.format(tmp=tmp_path) for a in args))
+    _expect(r, 2, message)
+    assert not any(tmp_path.iterdir())  # nothing written
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--rate", "nan"], "argument --rate: expected a finite number in (0, 1000], got 'nan'"),
+    (["--rate", "0"], "argument --rate: expected a finite number in (0, 1000], got '0'"),
+    (["--clock-hz", "0"], "argument --clock-hz: expected a finite number in (0, 10000], got '0'"),
+    (["--delay", "-1"], "argument --delay: expected a finite number in [0, 3600], got '-1'"),
+])
+def test_bag_player_numbers(tmp_path, args, message):
+    r = subprocess.run([str(BAG_PLAYER), str(tmp_path / "none"), *args], capture_output=True, text=True, timeout=60)
+    _expect(r, 2, message)
+
+
+@pytest.mark.parametrize("args, env, message", [
+    (["--duration", "nan"], {}, "--duration must be a number in [0.1, 3600], got 'nan'"),
+    (["--duration", "1e9"], {}, "--duration must be a number in [0.1, 3600], got '1e9'"),
+    (["--realtime", "1e9"], {}, "--realtime SPEED must be a number in [0.05, 20], got '1e9'"),
+    (["--dt", "0"], {}, "--dt must be a number in [0.01, 0.05], got '0'"),
+    (["--decision-dt", "inf"], {}, "--decision-dt must be a number in [0.01, 1], got 'inf'"),
+    (["--start-delay", "-1"], {}, "--start-delay must be a number in [0, 60], got '-1'"),
+    (["--seed", "4294967296"], {}, "--seed must be an integer in [0, 4294967295], got '4294967296'"),
+    ([], {"ROS_DOMAIN_ID": "300"}, "ROS_DOMAIN_ID must be an integer in [0, 232] (the ROS 2 range), got '300'"),
+    ([], {"ROS_DOMAIN_ID": "x"}, "ROS_DOMAIN_ID must be an integer in [0, 232] (the ROS 2 range), got 'x'"),
+])
+def test_run_scenario_numbers(tmp_path, args, env, message):
+    r = subprocess.run(["bash", str(SCRIPT), *args], capture_output=True, text=True, timeout=30, cwd=tmp_path,
+                       env={**os.environ, "ROS_DOMAIN_ID": "201", **env})
+    assert r.returncode == 64 and message in r.stderr, r.stderr
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("param, message", [
+    ("dt:=nan", "/sim_clock: parameter 'dt' is nan: expected a finite number"),
+    ("dt:=inf", "/sim_clock: parameter 'dt' is inf: expected a finite number"),
+    ("speed:=high", "/sim_clock: parameter 'speed' is 'high', expected a number"),
+])
+def test_node_parameters(param, message):
+    env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": "202"}
+    r = subprocess.run([str(SIM_CLOCK), "--ros-args", "-p", param], capture_output=True, text=True, timeout=60, env=env)
+    _expect(r, 2, message)
+
+
+def _cfg_file(tmp_path: Path, role: str = "lkv", weights: dict | None = None, **fields) -> Path:
+    import yaml
+    from conftest import small_config
+
+    cfg = small_config(role)
+    cfg["weights"].update(weights or {})
+    cfg.update(fields)
+    path = tmp_path / f"{role}.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+@pytest.mark.parametrize("role, weights, fields, message", [
+    ("lkv", {"alpha_comf": float("inf")}, {}, "field 'weights.alpha_comf' is inf: expected a finite number in [0, 1e+06]"),
+    ("lkv", {"alpha_comf": 1e308}, {}, "field 'weights.alpha_comf' is 1e+308: expected a finite number in [0, 1e+06]"),
+    ("lkv", {"alpha_comf": -0.5}, {}, "field 'weights.alpha_comf' is -0.5: expected a finite number in [0, 1e+06]"),
+    ("lkv", {"alpha_comf": "high"}, {}, "field 'weights.alpha_comf' is 'high': expected a finite number in [0, 1e+06]"),
+    ("lkv", {"alpha_safe_x": 0.0}, {}, "field 'weights.alpha_safe_x' is 0.0: expected a finite number in (0, 1e+06]"),
+    ("lkv", {}, {"gamma": 1.0}, "field 'gamma'"),
+    ("lkv", {}, {"solver": {"eval_rtol": 0.0}}, "field 'solver.eval_rtol' is 0.0: expected a finite number in (0, 0.1]"),
+    ("lkv", {}, {"solver": {"speed": 2}}, "unknown solver option(s) ['speed']"),
+    ("lcv", {}, {"actions": {"ax": [-4.0, 4.0, 9]}}, "actions"),
+])
+def test_config_fields_are_checked_before_solving(tmp_path, role, weights, fields, message):
+    cfg = _cfg_file(tmp_path, role, weights, **fields)
+    tpm = REPO / f"policy_tools/models/{role}_tpm.npz"
+    r = _tools("solve", "--config", str(cfg), "--tpm", str(tpm), "--out", str(tmp_path / "p.npz"))
+    _expect(r, 2, f"{cfg}: ", message)
+    assert not (tmp_path / "p.npz").exists()
+
+
+def test_a_cache_that_is_a_file_is_named_at_once(tmp_path):
+    (tmp_path / "cache").write_text("not a folder")
+    r = _tools("prepare", env={"LANE_CHANGE_CACHE": str(tmp_path / "cache")})
+    _expect(r, 2, f"LANE_CHANGE_CACHE={tmp_path}/cache: {tmp_path}/cache is a file, not a folder")
+
+
+def test_inspect_outside_the_grid_says_where_it_draws(tmp_path):
+    r = _tools("inspect", str(TPM_FILE), "--at", "1e9", "0", "0", "0", "0", "--plot", str(tmp_path / "x.png"))
+    assert r.returncode == 0, r.stderr
+    assert "--at X_REL=1e+09 is outside the grid [-30, 50]" in r.stdout + r.stderr and "nearest edge" in r.stdout + r.stderr
+
+
+# ---- lists: an item given twice or unknown is refused, naming it; options that do not combine are refused ----
+
+@pytest.mark.parametrize("args, message", [
+    (["evaluate", "--pairs", "idm/gt,idm/gt", "--runs", "2", "--out", "{tmp}/e"],
+     "argument --pairs: pair 'idm/gt' is given twice (its runs would count twice)"),
+    (["evaluate", "--conditions", "nominal,nominal", "--runs", "2", "--out", "{tmp}/e"],
+     "argument --conditions: 'nominal,nominal': 'nominal' is given twice"),
+    (["evaluate", "--conditions", "nominal,wet", "--runs", "2", "--out", "{tmp}/e"],
+     "argument --conditions: 'nominal,wet': unknown item 'wet' (expected nominal, harsh)"),
+    (["evaluate", "--lkv-characters", "neutral,neutral", "--runs", "2", "--out", "{tmp}/e"],
+     "--lkv-characters: 'neutral' is given twice"),
+    (["evaluate", "--lkv-characters", "neutral", "--pairs", "idm/gt", "--runs", "2", "--out", "{tmp}/e"],
+     "they do not combine with --pairs"),
+    (["sweep", "--weights", "foo=1", "--alpha-agg=0", "--role", "lkv", "--out", "{tmp}/z"],
+     "argument --weights: unknown item 'foo'"),
+    (["sweep", "--weights", "alpha_comf=1,alpha_comf=2", "--alpha-agg=0", "--role", "lkv", "--out", "{tmp}/z"],
+     "argument --weights: 'alpha_comf' is given twice"),
+    (["sweep", "--alpha-agg=0,0", "--role", "lkv", "--out", "{tmp}/z"], "argument --alpha-agg: '0,0': '0' is given twice"),
+    (["sweep", "--role", "lkv", "--beta-agg=0", "--out", "{tmp}/z"], "--beta-agg is for the LCV, which --role lkv does not sweep"),
+    (["sweep", "--role", "lkv,lkv", "--alpha-agg=0", "--out", "{tmp}/z"], "argument --role: 'lkv,lkv': 'lkv' is given twice"),
+    (["replay", "--role", "lkv", "--driver", "sdp,sdp", "--out", "{tmp}/r"], "--driver: 'sdp' is given twice"),
+    (["calibrate", "--role", "lkv", "--comfort", "0.2,0.2", "--out", "{tmp}/c"], "argument --comfort: '0.2,0.2': '0.2' is given twice"),
+])
+def test_every_list_counts_each_item_once(tmp_path, args, message):
+    r = _tools(*(a.format(tmp=tmp_path) for a in args))
+    _expect(r, 2, message)
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("only", ["lkv,lkv", "core,lcv,core"])
+def test_run_scenario_only_counts_each_part_once(tmp_path, only):
+    r = subprocess.run(["bash", str(SCRIPT), "--only", only], capture_output=True, text=True, timeout=30, cwd=tmp_path,
+                       env={**os.environ, "ROS_DOMAIN_ID": "201"})
+    assert r.returncode == 64 and "twice" in r.stderr and f"('{only}')" in r.stderr, r.stderr

@@ -12,12 +12,14 @@ import numpy as np
 from policy_tools.checks import check_out_folder
 from policy_tools.defaults import load_human_reference
 from policy_tools.execution import SCHEDULER_HELP
+from policy_tools.values import COUNT, SEED, Range, option, option_list, unique
 
 from ..core.scenario import CONDITIONS, ScenarioConfig, check_steps
 from . import report
 from .batch import LCV_CHOICES, LKV_CHOICES, aggregate, check_runs, run_batch, run_one
 
 DEFAULT_PAIRS = "idm/gt,idm/sdp,sdp/gt,sdp/sdp"
+WORKERS = Range(1, 1024, integer=True)
 
 
 def _split_pair(item: str) -> tuple[str, str] | None:
@@ -30,6 +32,7 @@ def _split_pair(item: str) -> tuple[str, str] | None:
 
 
 def parse_pairs(text: str) -> list[tuple[str, str]]:
+    """LKV/LCV pairs, each once (a pair given twice would run the same seeds twice and count them twice)."""
     pairs = []
     for item in text.split(","):
         split = _split_pair(item.strip())
@@ -41,35 +44,32 @@ def parse_pairs(text: str) -> list[tuple[str, str]]:
             raise argparse.ArgumentTypeError(f"pair {item!r}: the LKV must be one of {LKV_CHOICES} (human is not a batch option)")
         if lcv.split(":")[0] not in LCV_CHOICES:
             raise argparse.ArgumentTypeError(f"pair {item!r}: the LCV must be one of {LCV_CHOICES} (human is not a batch option)")
+        if (lkv, lcv) in pairs:
+            raise argparse.ArgumentTypeError(f"pair {item.strip()!r} is given twice (its runs would count twice)")
         pairs.append((lkv, lcv))
     return pairs
-
-
-def parse_conditions(text: str) -> list[str]:
-    out = [c.strip() for c in text.split(",")]
-    bad = [c for c in out if c not in CONDITIONS]
-    if bad:
-        raise argparse.ArgumentTypeError(f"unknown condition(s) {bad}; choose from {CONDITIONS}")
-    return out
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.description = ("Run decision-maker pairs (LKV/LCV) over N seeded runs in nominal and harsh conditions and write "
                      "results.csv, table3.md and figures in the style of the paper's Figs. 6-13.")
-    p.add_argument("--pairs", type=parse_pairs, default=parse_pairs(DEFAULT_PAIRS),
+    p.add_argument("--pairs", type=parse_pairs, default=None,
                    help=f"comma-separated LKV/LCV pairs; LKV in {LKV_CHOICES}, LCV in {LCV_CHOICES}; sdp may name a "
                         f"character or policy file (sdp:aggressive, sdp:/path/p.npz) (default {DEFAULT_PAIRS})")
-    p.add_argument("--runs", type=int, default=1000, help="runs per pair and condition (default 1000)")
-    p.add_argument("--conditions", type=parse_conditions, default=list(CONDITIONS),
-                   help="comma-separated: nominal (perfect information) and/or harsh (near-collision starts, noisy sensing)")
-    p.add_argument("--seed", type=int, default=0, help="first seed; run i uses seed + i for every pair (default 0)")
+    p.add_argument("--runs", type=option(COUNT), default=1000, help="runs per pair and condition, >= 1 (default 1000)")
+    p.add_argument("--conditions", type=option_list(known=CONDITIONS), default=list(CONDITIONS),
+                   help="comma-separated, each once: nominal (perfect information) and/or harsh (near-collision "
+                        "starts, noisy sensing)")
+    p.add_argument("--seed", type=option(SEED), default=0,
+                   help="first seed, an integer in [0, 2^32 - 1]; run i uses seed + i for every pair (default 0)")
     p.add_argument("--out", type=Path, required=True, help="output folder (new or empty)")
-    p.add_argument("--dt", type=float, default=ScenarioConfig.dt, help="simulation step, s (0.01-0.05; default 0.05)")
-    p.add_argument("--decision-dt", type=float, default=ScenarioConfig.decision_dt,
+    p.add_argument("--dt", type=option(Range(0.01, 0.05)), default=ScenarioConfig.dt,
+                   help="simulation step, s, in [0.01, 0.05] (default 0.05)")
+    p.add_argument("--decision-dt", type=option(Range(0.0, 10.0, lo_open=True)), default=ScenarioConfig.decision_dt,
                    help="decision period of every driver, s (a multiple of --dt; default 0.1)")
     p.add_argument("--vehicle-model", choices=("point_mass", "ks", "st"), default="point_mass",
                    help="vehicle dynamics: point_mass (eq. 5 exactly) or the single-track ks / st models")
-    p.add_argument("--workers", type=int, default=0, help="worker processes (default: both cores)")
+    p.add_argument("--workers", type=option(WORKERS), default=None, help="worker processes, >= 1 (default: both cores)")
     p.add_argument("--no-tracker", action="store_true",
                    help="harsh runs: drivers act on the raw noisy measurements instead of the Kalman tracker's estimate")
     p.add_argument("--no-figures", action="store_true", help="write the tables only")
@@ -78,8 +78,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scheduler", default=None, help=SCHEDULER_HELP)
     p.add_argument("--lkv-characters", default="", metavar="LIST",
                    help="character study: SDP LKV characters (conservative, neutral, aggressive, ZOO@alpha_agg=V, a "
-                        "policy file), comma-separated; with --lcv-characters every combination runs (SDP vs SDP) and "
-                        "characters.csv / characters.png give the matrix")
+                        "policy file), comma-separated, each once; with --lcv-characters every combination runs (SDP vs "
+                        "SDP) and characters.csv / characters.png give the matrix (not with --pairs)")
     p.add_argument("--lcv-characters", default="", metavar="LIST", help="character study: SDP LCV characters (see above)")
 
 
@@ -87,11 +87,14 @@ def run_evaluate(a: argparse.Namespace) -> int:
     check_steps(a.dt, a.decision_dt, ("--dt", "--decision-dt"))
     cfg = ScenarioConfig(dt=a.dt, decision_dt=a.decision_dt, vehicle_model=a.vehicle_model, tracker=not a.no_tracker)
     study = _character_pairs(a)
-    pairs = study[0] if study else a.pairs
+    if study and a.pairs is not None:  # a study is its own set of pairs: refused, rather than one dropped
+        raise ValueError("--lkv-characters / --lcv-characters run every SDP/SDP combination of the characters; they do "
+                         "not combine with --pairs (run the pairs in an evaluation of their own)")
+    pairs = study[0] if study else (a.pairs or parse_pairs(DEFAULT_PAIRS))
     check_runs(len(pairs), len(a.conditions), a.runs, "--runs")
     out: Path = check_out_folder(a.out)
     t0 = time.perf_counter()
-    results = run_batch(pairs, a.conditions, a.runs, a.seed, cfg, workers=a.workers or None, scheduler=a.scheduler)
+    results = run_batch(pairs, a.conditions, a.runs, a.seed, cfg, workers=a.workers, scheduler=a.scheduler)
     wall = time.perf_counter() - t0
     out.mkdir(parents=True, exist_ok=True)
     rows = [aggregate(lkv, lcv, cond, runs) for (lkv, lcv, cond), runs in results.items()]
@@ -120,15 +123,15 @@ def _character_pairs(a: argparse.Namespace):
     """(SDP/SDP pairs, LKV characters, LCV characters) of a character study, or None."""
     if not (a.lkv_characters or a.lcv_characters):
         return None
-    def names(text: str) -> list[str]:
+    def names(text: str, option: str) -> list[str]:
         out: list[str] = []
         for c in (c.strip() for c in (text or "neutral").split(",")):
             if out and "=" in c and "@" not in c:  # the next key of a selector (ZOO@a=1,b=2)
                 out[-1] += "," + c
             elif c:
                 out.append(c)
-        return ["sdp" if c == "neutral" else f"sdp:{c}" for c in out]
-    lkv, lcv = names(a.lkv_characters), names(a.lcv_characters)
+        return ["sdp" if c == "neutral" else f"sdp:{c}" for c in unique(out, option)]
+    lkv, lcv = names(a.lkv_characters, "--lkv-characters"), names(a.lcv_characters, "--lcv-characters")
     return [(x, y) for x in lkv for y in lcv], lkv, lcv
 
 
@@ -204,8 +207,8 @@ def add_human_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ngsim", nargs="+", default=[], metavar="FILE", help="NGSIM files (default: the shipped TPMs' sources)")
     p.add_argument("--commonroad", nargs="+", default=[], metavar="FILE_OR_DIR",
                    help="CommonRoad files or folders (default: the shipped TPMs' sources)")
-    p.add_argument("--folds", type=int, default=5,
-                   help="grouped folds: each SDP policy is solved against a TPM of the other folds (default 5)")
+    p.add_argument("--folds", type=option(Range(2, 1000, integer=True)), default=5,
+                   help="grouped folds, >= 2: each SDP policy is solved against a TPM of the other folds (default 5)")
     p.add_argument("--out", type=Path, required=True, help="output folder (new or empty)")
 
 
@@ -257,9 +260,12 @@ def _sdp_policies(role: str, arg: str, per, fold, shipped, progress: bool = True
 def run_replay(a: argparse.Namespace) -> int:
     from . import replay as rp
 
+    names = unique([m.strip() for m in (a.driver or DEFAULT_MODELS[a.role]).split(",") if m.strip()], "--driver")
+    for name in names:  # every model known before any data is read
+        if not name.startswith("sdp"):
+            rp.baseline(a.role, name)
     check_out_folder(a.out)
     cases, per, fold, shipped = _human_data(a)
-    names = [m.strip() for m in (a.driver or DEFAULT_MODELS[a.role]).split(",") if m.strip()]
     models = {}
     for name in names:
         kind, _, arg = name.partition(":")
@@ -286,12 +292,13 @@ def add_calibrate_arguments(p: argparse.ArgumentParser) -> None:
                      "training folds and report it on held-out folds, beside the hand-picked defaults and the "
                      "baselines (calibration.json, calibration.md, <role>_calibrated.yaml).")
     add_human_arguments(p)
-    p.add_argument("--safety-scale", default="4,1,0.25",
-                   help="factors on both safety weights (a smaller factor is a larger safety cost; default 4,1,0.25)")
-    p.add_argument("--comfort", default="0.2,0.5,1",
-                   help="comfort weights to try (alpha_comf; beta_comf_x and beta_comf_y alike) (default 0.2,0.5,1); "
-                        "the hand-picked default candidate is always added")
-    p.add_argument("--workers", type=int, default=2, help="solver processes sharing the cores (default 2)")
+    p.add_argument("--safety-scale", type=option_list(Range(1e-6, 1e6)), default=[4.0, 1.0, 0.25],
+                   help="factors on both safety weights, each in [1e-6, 1e6] and given once (a smaller factor is a "
+                        "larger safety cost; default 4,1,0.25)")
+    p.add_argument("--comfort", type=option_list(Range(0.0, 1e6)), default=[0.2, 0.5, 1.0],
+                   help="comfort weights to try, each in [0, 1e6] and given once (alpha_comf; beta_comf_x and "
+                        "beta_comf_y alike) (default 0.2,0.5,1); the hand-picked default candidate is always added")
+    p.add_argument("--workers", type=option(WORKERS), default=2, help="solver processes sharing the cores, >= 1 (default 2)")
     p.add_argument("--scheduler", default=None, help=SCHEDULER_HELP)
 
 
@@ -304,11 +311,7 @@ def run_calibrate(a: argparse.Namespace) -> int:
     from . import replay as rp
     from .calibration import calibrate
 
-    try:
-        scales = [float(v) for v in a.safety_scale.split(",")]
-        comforts = [float(v) for v in a.comfort.split(",")]
-    except ValueError:
-        raise SystemExit(f"calibrate: --safety-scale {a.safety_scale!r} / --comfort {a.comfort!r}: comma-separated numbers") from None
+    scales, comforts = a.safety_scale, a.comfort
     check_out_folder(a.out)
     cases, per, fold, shipped = _human_data(a)
     res = calibrate(cases, fold, a.role, fold_tpms(per, fold, shipped), scales, comforts, a.workers,

@@ -26,6 +26,7 @@ from rosgraph_msgs.msg import Clock
 
 from policy_tools.data.bag import BagContents, read_bag
 from policy_tools.data.tracks import DataError
+from policy_tools.values import Range, option
 
 from .common import RELIABLE
 from .mcap_recorder import message_class
@@ -34,18 +35,20 @@ from .mcap_recorder import message_class
 def parse_args(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="bag_player", description=__doc__.split("\n\n")[0])
     p.add_argument("bag", help="bag folder (metadata.yaml + .mcap) or .mcap file")
-    p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1)")
+    p.add_argument("--rate", type=option(Range(0.0, 1000.0, lo_open=True)), default=1.0,
+                   help="playback speed factor, in (0, 1000] (default 1)")
     p.add_argument("--topics", nargs="+", help="play only these topics")
     p.add_argument("--exclude", nargs="+", default=[], help="do not play these topics")
     p.add_argument("--remap", nargs="+", default=[], metavar="FROM:=TO", help="publish topic FROM as TO")
     p.add_argument("--no-clock", action="store_true", help="do not publish /clock from the bag's time")
-    p.add_argument("--clock-hz", type=float, default=100.0, help="/clock rate in wall Hz (default 100)")
-    p.add_argument("--delay", type=float, default=1.0, help="wall seconds between discovery and the first message")
-    p.add_argument("--wait-for-subscribers", type=int, nargs="?", const=1, default=0, metavar="N",
+    p.add_argument("--clock-hz", type=option(Range(0.0, 10000.0, lo_open=True)), default=100.0,
+                   help="/clock rate in wall Hz, in (0, 10000] (default 100)")
+    p.add_argument("--delay", type=option(Range(0.0, 3600.0)), default=1.0,
+                   help="wall seconds between discovery and the first message, in [0, 3600] (default 1)")
+    p.add_argument("--wait-for-subscribers", type=option(Range(1, 1000, integer=True)), nargs="?", const=1, default=0,
+                   metavar="N",
                    help="wait (up to 60 s) until every played topic has N subscribers (default 1)")
     a = p.parse_args(argv)
-    if a.rate <= 0:
-        p.error(f"--rate must be > 0, got {a.rate}")
     bad = [r for r in a.remap if ":=" not in r]
     if bad:
         p.error(f"--remap takes FROM:=TO, got {bad}")
