@@ -21,6 +21,7 @@ from .commonroad_legacy import LEGACY_VERSIONS, ObstacleStates, parse_root, read
 from .tracks import DataError, ReadReport, VehicleTrack, split_at_gaps
 
 HOPS = 3
+log = logging.getLogger(__name__)
 
 
 def polyline_frame(vertices: np.ndarray):
@@ -139,6 +140,40 @@ def _header_version(path: Path) -> str:
     return m.group(1) if m else ""
 
 
+def _check_layout(path: Path, version: str) -> None:
+    """Refuse a file whose header names another release than its elements are laid out in (2020a files
+    hold ``<dynamicObstacle>`` elements, the older releases ``<obstacle>`` with a ``<role>``): each reader
+    then fails deep inside, or finds nothing."""
+    data = path.read_bytes()
+    layout = "2020a" if b"<dynamicObstacle" in data else "2018b or older" if b"<role>" in data else ""
+    if layout and (layout == "2020a") != (version == "2020a"):
+        raise DataError(f"{path}: its header says commonRoadVersion=\"{version}\", but its obstacles are laid out as in "
+                        f"the {layout} format ({'<dynamicObstacle>' if layout == '2020a' else '<obstacle> with <role>'} "
+                        "elements); correct the header's version (or convert the file)")
+
+
+#: a step whose displacement exceeds the recorded speed's by this factor and margin is a jump of position
+JUMP_FACTOR, JUMP_MARGIN_M = 2.0, 5.0
+
+
+def _jump(o: ObstacleStates, dt: float) -> str:
+    """The first jump of position in a track that its recorded speeds cannot explain (units mixed within the
+    file, such as feet among metres, make jumps of about 3.28x), described; '' when there is none."""
+    if len(o.t) < 2 or not np.all(np.isfinite(o.v)):
+        return ""
+    step = np.linalg.norm(np.diff(o.xy, axis=0), axis=1)
+    allowed = (np.abs(o.v[1:]) + np.abs(o.v[:-1])) / 2 * np.diff(o.t)
+    bad = np.flatnonzero(step > JUMP_FACTOR * allowed + JUMP_MARGIN_M)
+    if not len(bad):
+        return ""
+    i = int(bad[0])
+    r = float(np.linalg.norm(o.xy[i + 1]) / max(np.linalg.norm(o.xy[i]), 1e-9))
+    units = f"; positions change by {r:.2f}x there" + (" (metres and feet mixed?)" if abs(r - 3.28) < 0.1 or
+                                                         abs(1 / r - 3.28) < 0.1 else "") if r > 0 else ""
+    return (f"positions jump by {step[i]:.1f} m in one step at t = {o.t[i]:.1f} s where the recorded speed allows "
+            f"{allowed[i]:.1f} m{units}")
+
+
 def _read_with_commonroad_io(path: Path):
     """(lanelet network, dt, dynamic obstacles) of a 2018b / 2020a file."""
     from commonroad.common.file_reader import CommonRoadFileReader
@@ -187,6 +222,7 @@ def read_commonroad(path: str | Path) -> tuple[CommonRoadScene, ReadReport]:
     if not path.is_file():
         raise DataError(f"{path}: no such CommonRoad file")
     version = _header_version(path)
+    _check_layout(path, version)
     if version in LEGACY_VERSIONS:
         net, dt, obstacles = read_legacy(path, parse_root(path))
     else:
@@ -196,6 +232,12 @@ def read_commonroad(path: str | Path) -> tuple[CommonRoadScene, ReadReport]:
     tracks: dict[str, VehicleTrack] = {}
     for ob in obstacles:
         report.rows += len(ob.t)
+        jump = _jump(ob, dt)
+        if jump:  # its positions cannot be trusted: left out whole, and said so
+            log.warning("%s: obstacle %s left out: %s", path, ob.obstacle_id, jump)
+            for _ in range(len(ob.t)):
+                report.skip("states of an obstacle whose positions jump (mixed units?)", f"obstacle {ob.obstacle_id}: {jump}")
+            continue
         ok = np.all(np.isfinite(ob.xy), axis=1)
         for _ in range(int((~ok).sum())):
             report.skip("states with a non-finite position", f"obstacle {ob.obstacle_id}")
