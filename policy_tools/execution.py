@@ -16,8 +16,10 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
-from concurrent.futures import ProcessPoolExecutor
-from contextlib import contextmanager
+import sys
+import time
+from concurrent.futures import CancelledError, ProcessPoolExecutor
+from contextlib import contextmanager, suppress
 from functools import partial
 from typing import Any, Callable, Iterable, Iterator
 
@@ -26,6 +28,13 @@ SCHEDULER_HELP = ("where the jobs run: the local process pool (default), 'local'
                   "tcp://HOST:PORT (a running Dask scheduler); the results are the same")
 RETRIES = 3
 CONNECT_TIMEOUT_S = 10
+WAIT_REPORT_S = 10  # a Dask job waiting this long for a result says why, if no worker is connected
+
+
+def _comm_errors() -> tuple[type[BaseException], ...]:
+    from distributed.comm.core import CommClosedError
+
+    return (CommClosedError,)
 
 
 class SchedulerError(ValueError):
@@ -45,10 +54,15 @@ def check_scheduler(text: str | None) -> str | None:
 
 class _Local:
     def __init__(self, workers: int, initializer: Callable | None, initargs: tuple, start: str | None) -> None:
+        from .lifetime import init_worker, own_pool
+
         self.workers = workers
+        own_pool()
         ctx = multiprocessing.get_context(start) if start else None
-        self.pool = (ProcessPoolExecutor(workers, mp_context=ctx, initializer=initializer, initargs=initargs)
-                     if workers > 1 else None)
+        if start == "forkserver":  # it ends with this process (and so do the workers it forks)
+            ctx.set_forkserver_preload(["policy_tools._forkserver_preload"])
+        self.pool = (ProcessPoolExecutor(workers, mp_context=ctx, initializer=init_worker,
+                                         initargs=(initializer, *initargs)) if workers > 1 else None)
         if self.pool is None and initializer:
             initializer(*initargs)
 
@@ -66,8 +80,11 @@ class _Dask:
             from distributed import Client, LocalCluster
         except ImportError:
             raise SchedulerError("--scheduler needs Dask distributed: pip install 'dask[distributed]'") from None
-        logging.getLogger("distributed").setLevel(logging.WARNING)
+        # the client logs each lost connection with a traceback; what it means is said once, by map()
+        for name in ["distributed", *[n for n in logging.root.manager.loggerDict if n.startswith("distributed.")]]:
+            logging.getLogger(name).setLevel(logging.CRITICAL)
         self.cluster = None
+        self.address = scheduler
         try:
             if scheduler == "local":
                 self.cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
@@ -87,11 +104,31 @@ class _Dask:
 
     def map(self, fn: Callable, items: Iterable) -> Iterator[Any]:
         futures = self.client.map(fn, list(items), pure=False, retries=RETRIES)
+        t0 = time.monotonic()
         try:
             for f in futures:
-                yield f.result()
+                while True:
+                    try:
+                        yield f.result(timeout=WAIT_REPORT_S)
+                        break
+                    except TimeoutError:  # a wait that lasts: say what it waits for, if it is for workers
+                        self._no_workers(time.monotonic() - t0)
+                    except (OSError, CancelledError, *_comm_errors()) as exc:
+                        why = " ".join(str(exc).split())  # one line
+                        raise SchedulerError(f"the Dask scheduler at {self.address} went away mid-run "
+                                             f"({type(exc).__name__}: {why}); nothing was written") from None
         finally:
-            self.client.cancel(futures)
+            with suppress(Exception):
+                self.client.cancel(futures)
+
+    def _no_workers(self, waited: float) -> None:
+        try:
+            n = len(self.client.scheduler_info().get("workers", {}))
+        except Exception:  # the scheduler is gone: the next result says so
+            return
+        if n == 0:
+            print(f"policy-tools: waiting {waited:.0f} s for Dask workers: none is connected to {self.address}; "
+                  f"start them with `dask worker {self.address}`", file=sys.stderr, flush=True)
 
     def close(self) -> None:
         self.client.close()

@@ -124,3 +124,40 @@ def assert_odometry_is_the_trace(odom: dict[str, dict[int, tuple]], direct: dict
         assert diff[k, f] < tol, f"{role} step {k} {('x', 'y', 'vx', 'vy')[f]}: {got[k, f]!r} != core {want[k, f]!r}"
         worst = max(worst, float(diff[k, f]))
     return worst
+
+
+def run_processes(domain: str) -> list[tuple[int, str]]:
+    """The processes started with ROS_DOMAIN_ID=domain (the run's nodes), as (pid, command line)."""
+    found = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            env = (d / "environ").read_bytes().split(b"\0")
+            if f"ROS_DOMAIN_ID={domain}".encode() in env and b"--ros-args" in (d / "cmdline").read_bytes():
+                found.append((int(d.name), (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")))
+        except OSError:
+            continue
+    return found
+
+
+def node_pid(domain: str, ros_name: str) -> int | None:
+    ns, _, exe = ros_name.rpartition("/")
+    for pid, cmd in run_processes(domain):
+        first = cmd.split(" ", 2)[1] if cmd.startswith(("/", ".")) and "python" in cmd.split(" ", 1)[0] else cmd.split(" ", 1)[0]
+        if first.endswith(f"/{exe}") and (not ns or f"__ns:={ns}" in cmd):
+            return pid
+    return None
+
+
+def rosbags_read(folder: Path) -> tuple[int, float]:
+    """Messages in the bag (rosbags, an independent reader) and the last odometry time, s."""
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([folder]) as reader:
+        n, last = 0, -1.0
+        for conn, t, _raw in reader.messages():
+            n += 1
+            if conn.topic.endswith("/odom"):
+                last = max(last, t * 1e-9)
+        return n, last

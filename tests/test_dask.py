@@ -146,3 +146,33 @@ def test_an_unreachable_scheduler_is_a_clear_error(tmp_path):
     assert "Traceback" not in r.stderr and time.monotonic() - t < 60
     bad = _tools("sweep", "--alpha-agg=0", "--out", str(tmp_path / "z"), "--scheduler", "tcp://127.0.0.1")
     assert bad.returncode != 0 and "give the port too" in bad.stderr
+
+
+def test_a_scheduler_without_workers_says_so_and_its_loss_is_one_line(tmp_path):
+    """`--scheduler` naming a real scheduler with no worker (before: '0/4' and nothing more): the command says
+    what it waits for within seconds; the scheduler then killed mid-run: one line naming it, no traceback."""
+    port = _free_port()
+    addr = f"tcp://127.0.0.1:{port}"
+    sched = subprocess.Popen([BIN / "dask", "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        _wait_for(lambda: socket.socket().connect_ex(("127.0.0.1", port)) == 0, 60, "the scheduler did not start")
+        run = subprocess.Popen([BIN / "policy-tools", "evaluate", "--pairs", "idm/gt", "--runs", "4", "--conditions",
+                                "nominal", "--no-figures", "--out", str(tmp_path / "ev"), "--scheduler", addr],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        said = ""
+        while "for Dask workers" not in said:
+            line = run.stderr.readline()
+            assert line, f"the command ended without saying what it waits for: {said}"
+            said += line
+        assert f"none is connected to {addr}; start them with `dask worker {addr}`" in said, said
+        os.killpg(sched.pid, signal.SIGKILL)
+        _, err = run.communicate(timeout=120)
+    finally:
+        if sched.poll() is None:
+            os.killpg(sched.pid, signal.SIGKILL)
+        sched.wait()
+    assert run.returncode == 2, err
+    errors = [ln for ln in err.splitlines() if "error" in ln.lower()]
+    assert len(errors) == 1 and f"the Dask scheduler at {addr} went away mid-run" in errors[0], err
+    assert "Traceback" not in err and not (tmp_path / "ev").exists()

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 from conftest import REPO
-from ros_helpers import SCRIPT, Spinning, ros_env
+from ros_helpers import SCRIPT, Spinning, node_pid, ros_env, rosbags_read, run_processes
 
 INJECT = Path(__file__).parent / "fault_injection"
 ARTIFACTS = REPO / "test-artifacts"
@@ -85,43 +85,6 @@ class ClockWatch(Spinning):
 
     def _on(self, m) -> None:
         self.t = max(self.t, m.clock.sec + m.clock.nanosec * 1e-9)
-
-
-def run_processes(domain: str) -> list[tuple[int, str]]:
-    """The processes started with ROS_DOMAIN_ID=domain (the run's nodes), as (pid, command line)."""
-    found = []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            env = (d / "environ").read_bytes().split(b"\0")
-            if f"ROS_DOMAIN_ID={domain}".encode() in env and b"--ros-args" in (d / "cmdline").read_bytes():
-                found.append((int(d.name), (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")))
-        except OSError:
-            continue
-    return found
-
-
-def node_pid(domain: str, ros_name: str) -> int | None:
-    ns, _, exe = ros_name.rpartition("/")
-    for pid, cmd in run_processes(domain):
-        first = cmd.split(" ", 2)[1] if cmd.startswith(("/", ".")) and "python" in cmd.split(" ", 1)[0] else cmd.split(" ", 1)[0]
-        if first.endswith(f"/{exe}") and (not ns or f"__ns:={ns}" in cmd):
-            return pid
-    return None
-
-
-def read_bag(folder: Path) -> tuple[int, float]:
-    """Messages in the bag (rosbags, an independent reader) and the last odometry time, s."""
-    from rosbags.highlevel import AnyReader
-
-    with AnyReader([folder]) as reader:
-        n, last = 0, -1.0
-        for conn, t, _raw in reader.messages():
-            n += 1
-            if conn.topic.endswith("/odom"):
-                last = max(last, t * 1e-9)
-        return n, last
 
 
 def run_case(kind: str, fault: str, root: Path) -> Result:
@@ -189,7 +152,7 @@ def run_case(kind: str, fault: str, root: Path) -> Result:
             res.noticed_s = res.summary["fault_noticed_unix_s"] - t0
     if list(out.glob("*.mcap")):
         try:
-            res.bag_messages, res.bag_last_odom_s = read_bag(out)
+            res.bag_messages, res.bag_last_odom_s = rosbags_read(out)
         except Exception as exc:  # reported by the test, with the case
             res.error = f"rosbags cannot read the bag: {exc!r}"
     return res

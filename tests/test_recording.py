@@ -147,12 +147,16 @@ def test_killed_recorder_leaves_a_readable_bag(tmp_path):
     time.sleep(0.2)
     snapshot = tmp_path / "snapshot.mcap"
     shutil.copy(bag / "killed_0.mcap", snapshot)  # the file as the killed recorder left it
+    unrepaired = tmp_path / "unrepaired"
+    unrepaired.mkdir()
+    shutil.copy(snapshot, unrepaired / "killed_0.mcap")
+    shutil.copy(meta, unrepaired / "metadata.yaml")
     listed = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]
     rc = p.wait(timeout=60)
     assert rc == 21, p.stderr.read()  # the run itself goes on and completes; its record does not
     summary = json.loads((bag / "summary.json").read_text())
     assert summary["end_reason"] == "completed" and summary["observer_faults"][0]["node"] == "/mcap_recorder"
-    # an independent streaming reader reads the unfinished file up to its last complete chunk
+    # an independent streaming reader reads the file to its end
     from mcap.exceptions import EndOfFile
     from mcap.stream_reader import StreamReader
     from mcap.records import Message
@@ -165,8 +169,10 @@ def test_killed_recorder_leaves_a_readable_bag(tmp_path):
         except EndOfFile:
             pass
     assert n >= listed["message_count"] >= 40  # metadata.yaml describes what had been flushed
-    contents = BagContents()
-    assert len(list(read_bag(snapshot, None, contents))) == n and contents.truncated
+    contents = BagContents()  # the file ends as a complete MCAP file, with the summary of its last flush
+    assert len(list(read_bag(snapshot, None, contents))) == n and not contents.truncated and not contents.unindexed
+    # rosbags opens the file as the killed recorder left it, before any repair, with the same messages
+    assert len(_rosbags_read(unrepaired)[1]) == n
     # the script completed the bag (reindex): rosbags opens it, with data up to the kill and not after
     assert (bag / "killed_0.mcap.unindexed").is_file()
     conns, msgs = _rosbags_read(bag)

@@ -1,9 +1,10 @@
 """rosbag2 MCAP bags as driving data: a reader that needs no ROS install, and bags -> scenes.
 
 :func:`read_bag` yields every message of a bag folder (``metadata.yaml`` + ``*.mcap``) or of a bare
-``.mcap`` file in log-time order.  A file that was never closed (a killed recorder: no summary, no
-footer, maybe half a chunk at the end) is read record by record up to its last complete chunk, and the
-report says where it stopped.  Messages are decoded with the rosbags type store (ROS 2 Jazzy types, no
+``.mcap`` file in log-time order.  A file that was never closed (a killed recorder) is read up to its last
+flush: this project's writer ends the file at every flush with a footer without a summary (the report
+calls it unindexed); a file of another writer that just stops (no footer, maybe half a chunk at the end) is
+read record by record up to its last complete chunk, and the report says where it stopped.  Messages are decoded with the rosbags type store (ROS 2 Jazzy types, no
 rclpy needed).
 
 :func:`read_bag_scene` turns a bag of this simulator (``/lkv/odom``, ``/lcv/odom``, and the lane width
@@ -45,6 +46,7 @@ class BagContents:
     qos: dict[str, str] = field(default_factory=dict)  # offered_qos_profiles text per topic
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     truncated: dict[str, int] = field(default_factory=dict)  # file -> messages read before the break
+    unindexed: dict[str, int] = field(default_factory=dict)  # file -> messages: complete, but without summary
 
 
 @lru_cache(maxsize=1)
@@ -156,6 +158,8 @@ def _read_file(f: Path, topics: set[str] | None, contents: BagContents) -> list[
                 header |= isinstance(rec, Header)
                 footer |= isinstance(rec, Footer)
                 state.add(rec)
+                if isinstance(rec, Footer) and not rec.summary_start:  # the writer's provisional end: not closed
+                    contents.unindexed[str(f)] = len(state.out)
                 if closed and isinstance(rec, Footer) and rec.summary_start and rec.summary_crc:
                     here = fh.tell()
                     fh.seek(rec.summary_start)  # the CRC covers the summary and the footer up to the CRC itself

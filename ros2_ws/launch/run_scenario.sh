@@ -76,7 +76,7 @@ while [ $# -gt 0 ]; do
     --decision-dt) DECISION_DT="$2"; shift 2 ;;
     --vehicle-model) MODEL="$2"; shift 2 ;;
     --human-vehicle-model) HUMAN_MODEL="$2"; shift 2 ;;
-    --realtime) MODE=realtime; if [[ "${2:-}" =~ ^[0-9.]+$ ]]; then SPEED="$2"; shift; fi; shift ;;
+    --realtime) MODE=realtime; if [[ "${2:-}" =~ ^[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$|^[+-]?(nan|inf)$ ]]; then SPEED="$2"; shift; fi; shift ;;
     --network) export ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET; NETWORK=1; shift ;;
     --only) ONLY="$2"; shift 2 ;;
     --start-delay) START_DELAY="$2"; shift 2 ;;
@@ -92,10 +92,28 @@ done
 case "$LKV" in sdp|idm|human) ;; *) echo "run_scenario.sh: --lkv must be sdp, idm or human, got '$LKV'" >&2; exit 64 ;; esac
 case "$LCV" in sdp|gt|human) ;; *) echo "run_scenario.sh: --lcv must be sdp, gt or human, got '$LCV'" >&2; exit 64 ;; esac
 case "$HUMAN_MODEL" in point_mass|ks|st) ;; *) echo "run_scenario.sh: --human-vehicle-model must be point_mass, ks or st, got '$HUMAN_MODEL'" >&2; exit 64 ;; esac
-[[ "$SEED" =~ ^[0-9]+$ ]] || { echo "run_scenario.sh: --seed must be a non-negative integer, got '$SEED'" >&2; exit 64; }
+[[ "$SEED" =~ ^[0-9]+$ ]] && [ ${#SEED} -le 10 ] && [ "$SEED" -le 4294967295 ] ||
+  { echo "run_scenario.sh: --seed must be an integer in [0, 4294967295], got '$SEED'" >&2; exit 64; }
+number_in() {  # OPTION VALUE LO HI: a finite decimal number in [LO, HI] (what the nodes' parameters accept)
+  if ! [[ "$2" =~ ^[+]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$ ]] ||
+     ! awk -v v="$2" -v lo="$3" -v hi="$4" 'BEGIN { exit !(v + 0 >= lo + 0 && v + 0 <= hi + 0) }'; then
+    echo "run_scenario.sh: $1 must be a number in [$3, $4], got '$2'" >&2; exit 64
+  fi
+}
+number_in --duration "$DURATION" 0.1 3600
+number_in --dt "$DT" 0.01 0.05
+number_in --decision-dt "$DECISION_DT" 0.01 1
+number_in --start-delay "$START_DELAY" 0 60
+[ "$MODE" = realtime ] && number_in "--realtime SPEED" "$SPEED" 0.05 20
+if [ -n "${ROS_DOMAIN_ID:-}" ] && ! { [[ "$ROS_DOMAIN_ID" =~ ^[0-9]{1,3}$ ]] && [ "$ROS_DOMAIN_ID" -le 232 ]; }; then
+  echo "run_scenario.sh: ROS_DOMAIN_ID must be an integer in [0, 232] (the ROS 2 range), got '$ROS_DOMAIN_ID'" >&2; exit 64
+fi
 [ -n "${ONLY//,/}" ] || { echo "run_scenario.sh: --only takes core, lkv, lcv (comma-separated) or all, got '$ONLY'" >&2; exit 64; }
+seen_parts=","
 for part in ${ONLY//,/ }; do
   case "$part" in all|core|lkv|lcv) ;; *) echo "run_scenario.sh: --only takes core, lkv, lcv (comma-separated) or all, got '$part'" >&2; exit 64 ;; esac
+  [[ "$seen_parts" == *",$part,"* ]] && { echo "run_scenario.sh: --only names $part twice ('$ONLY'): give each part once" >&2; exit 64; }
+  seen_parts="$seen_parts$part,"
 done
 if [ -n "$LKV_POLICY" ] && [ "$LKV" != sdp ]; then
   echo "run_scenario.sh: --lkv-policy is for an SDP LKV, but --lkv is $LKV" >&2; exit 64
@@ -148,6 +166,7 @@ exe() {  # the command that runs executable $1
 }
 
 NAMES=(); PIDS=(); OBSERVER_FAULTS=(); SCRIPT_FAULT=""
+export LCS_LAUNCHER_PID=$$  # every node started here ends when this script does, even on SIGKILL (PR_SET_PDEATHSIG)
 start() {  # start NAME EXE ARGS...
   local name="$1" cmd
   cmd="$(exe "$2")" || exit 2
@@ -185,7 +204,7 @@ fault_summary() {  # node what-happened: summary.json for a run that ended by a 
   local noticed; noticed=$(date +%s.%N)  # when this script saw it (Unix time): the fault's own bounds count from it
   echo "run_scenario.sh: $2" >&2
   python3 - "$OUT/summary.json" "$1" "$2" "$SEED" "$noticed" <<'PY'
-import json, sys
+import json, os, sys
 path, node, fault, seed, noticed = sys.argv[1:]
 try:  # the first judge of the run writes it
     with open(path, "x") as f:
@@ -193,6 +212,10 @@ try:  # the first judge of the run writes it
                    "fault_noticed_unix_s": float(noticed)}, f, indent=2)
 except FileExistsError:
     pass
+except OSError as e:  # a full or read-only disk: the fault is on the terminal only (no empty file left)
+    print(f"run_scenario.sh: could not write {path}: {e.strerror}", file=sys.stderr)
+    if os.path.exists(path) and os.path.getsize(path) == 0:
+        os.unlink(path)
 PY
 }
 last_error() {  # the last error line of a node's log, for the message
@@ -218,7 +241,7 @@ for role in ${HUMAN//,/ }; do  # a person drives a vehicle of this host from the
     echo "run_scenario.sh: --input keyboard needs a terminal (or use --input joystick)" >&2; exit 64
   fi
 done
-rm -f "$OUT/logs/.domain_checked" "$OUT/logs/.moving" "$OUT/logs/clock_fault.json"  # a reused --out: no stale marks
+rm -f "$OUT/logs/.domain_checked" "$OUT/logs/.moving" "$OUT/logs/clock_fault.json" "$OUT/logs/.clock_seen"  # a reused --out: no stale marks
 # every SDP policy of this host ready before any node starts: a default solved on first use (with its progress
 # here), not by a driver while the clock waits for it
 PREPARE=()
@@ -285,7 +308,7 @@ for role in lkv lcv; do
   watchdog=0.0  # the clock does not wait for a person's commands: a late one, the vehicle drives itself safely
   [ "$kind" = human ] && watchdog=0.5
   start "$role-vehicle_dynamics" vehicle_dynamics -r "__ns:=/$role" "${COMMON[@]}" -p "vehicle_model:=$vmodel" \
-    -p "cmd_timeout_s:=$watchdog"
+    -p "cmd_timeout_s:=$watchdog" -p "first_clock_file:=$OUT/logs/.clock_seen"
   if [ "$kind" = human ]; then
     if [ "$INPUT" = keyboard ]; then  # on this terminal; its log (stderr) goes to the log file
       STDIO=tty start "$role-teleop_keyboard" teleop_keyboard -r "__ns:=/$role" "${COMMON[@]}"
@@ -300,9 +323,14 @@ for role in lkv lcv; do
 done
 
 # wait for the run to end: the supervisor (or, with --only, every node started here) exits
-status=""
+status=""; waiting_since=$SECONDS; said=0
 while [ -z "$status" ]; do
   sleep 0.2
+  if ! want core && [ ! -e "$OUT/logs/.clock_seen" ] && [ $(( SECONDS - waiting_since )) -ge $(( said + 15 )) ]; then
+    said=$(( SECONDS - waiting_since ))  # a host without the core: say every 15 s that it still waits, and for what
+    echo "run_scenario.sh: still waiting for the core host's clock (sim_clock) on ROS_DOMAIN_ID=$ROS_DOMAIN_ID:" \
+      "${said} s so far; the nodes here give up after 120 s" >&2
+  fi
   for i in "${!PIDS[@]}"; do
     pid=${PIDS[$i]}; name=${NAMES[$i]}
     kill -0 "$pid" 2>/dev/null && continue
@@ -312,6 +340,11 @@ while [ -z "$status" ]; do
       echo "run_scenario.sh: $name could not start:" >&2
       grep -hiE "error|exception" "$OUT/logs/$name.log" | tail -n 3 >&2
       status=2; break
+    fi
+    if [ "$name" = mcap_recorder ] && [ $rc = 28 ]; then  # DISK_FULL: the record cannot go on, nor can the run
+      fault_summary /mcap_recorder "the disk of $OUT is full ($(df -h --output=target,avail "$OUT" 2>/dev/null |
+        tail -n 1 | awk '{print $1 ", " $2 " free"}')): /mcap_recorder stopped recording; the bag is readable up to its last flush"
+      rec_died=$rc; status=20; break
     fi
     if [ "$name" = mcap_recorder ] || [ "$name" = rerun_bridge ]; then
       if [ $rc != 0 ] && [ ! -e "$OUT/logs/.moving" ]; then  # the run was asked with it: it cannot start as asked
@@ -366,6 +399,11 @@ except (OSError, ValueError, KeyError):
         "nodes (the core host's clock ends the run)" >&2
       status=20; break
     fi
+    if [ $rc = 20 ] && ! want core; then  # no clock at all, or the core's clock stopped: this host's run failed
+      echo "run_scenario.sh: $(ros_name "$name") ended: $(grep -h "ending" "$OUT/logs/$name.log" | tail -n 1 |
+        sed 's/^.*\]: //')" >&2
+      status=20; break
+    fi
   done
   if ! want core && [ -z "$status" ]; then  # no judge here: the run is over for this host once its nodes are
     running=0; for i in "${!PIDS[@]}"; do [ "${PIDS[$i]}" != 0 ] && kill -0 "${PIDS[$i]}" 2>/dev/null && running=1; done
@@ -395,11 +433,13 @@ for i in "${!PIDS[@]}"; do
   fi
   wait "$pid"; rc=$?; PIDS[$i]=0
   [ "$name" = mcap_recorder ] && rec_rc=$rc
+  [ "$name" = mcap_recorder ] && [ $rc = 28 ] &&  # the disk filled up as the recorder closed the bag
+    OBSERVER_FAULTS+=("/mcap_recorder the disk of $OUT is full: the bag ends before the run (readable up to its last flush)")
 done
 PIDS=($(for p in "${PIDS[@]}"; do [ "$p" != 0 ] && echo "$p"; done))
 stop_all
 if [ -n "$rec_rc" ]; then
-  if [ "$rec_rc" != 0 ] && [ "$rec_rc" != 20 ] && ls "$OUT"/*.mcap >/dev/null 2>&1; then  # killed or crashed: complete the bag
+  if [ "$rec_rc" != 0 ] && [ "$rec_rc" != 20 ] && [ "$rec_rc" != 28 ] && ls "$OUT"/*.mcap >/dev/null 2>&1; then  # killed or crashed: complete the bag
     echo "run_scenario.sh: the recorder did not close the bag ($rec_rc); reindexing $OUT" >&2
     $(exe bag_tools) reindex "$OUT" >&2
   fi

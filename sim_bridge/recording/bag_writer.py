@@ -3,12 +3,18 @@
 The bag is a folder with ``metadata.yaml`` (rosbag2 format version 9, as ROS 2 Jazzy writes it) and one
 ``.mcap`` file: profile ``ros2``, ``cdr`` messages, ``ros2msg`` schemas (the full concatenated message
 definition, as rosbag2 stores it), ``offered_qos_profiles`` on every channel.  :meth:`BagWriter.flush`
-closes the chunk in progress and rewrites ``metadata.yaml`` with the counts written so far, so after a
-SIGKILL the file holds every message up to the last flush, and ``metadata.yaml`` says what that is.
-:func:`reindex` (like ``ros2 bag reindex``) turns such a file into a complete one with a summary.
+closes the chunk in progress, ends the file with a provisional end (a DataEnd record, the summary and
+index of everything so far, the footer and the closing magic, which the next write replaces) and rewrites
+``metadata.yaml`` with the counts written so far.  So whatever kills the writer (SIGKILL of it or of its
+whole process group, a closed terminal, a full disk), the file is at every moment but the instant of a
+write a complete, indexed MCAP file that every reader opens (rosbags, mcap, ros2 bag), holding every
+message up to the last flush, and ``metadata.yaml`` says what that is.  :func:`reindex` (like ``ros2 bag
+reindex``) repairs a file cut in the middle of a write (or by another writer).
 """
 from __future__ import annotations
 
+import copy
+import errno
 import json
 import os
 import shutil
@@ -18,12 +24,15 @@ import tempfile
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 
-from policy_tools.data.bag import BagContents, read_bag, typestore
+from policy_tools.data.bag import MAGIC, BagContents, read_bag, typestore
 from policy_tools.data.tracks import DataError
+
+if TYPE_CHECKING:
+    from mcap.writer import Writer
 
 #: offered QoS as rosbag2 (Jazzy) writes it; durations "infinite" as rmw reports them
 _INFINITE = {"sec": 9223372036, "nsec": 854775807}
@@ -73,6 +82,108 @@ def _register(msgtype: str) -> None:
                 _register(sub)
 
 
+class _Tail:
+    """A stream that collects what a writer writes after position ``start`` of the file (``tell`` counts from it)."""
+
+    def __init__(self, start: int) -> None:
+        self.start, self.data = start, bytearray()
+
+    def write(self, data) -> int:
+        self.data += data
+        return len(data)
+
+    def tell(self) -> int:
+        return self.start + len(self.data)
+
+    def flush(self) -> None:
+        pass
+
+
+def _provisional_end(w: "Writer", at: int) -> bytes:
+    """What ``w.finish()`` would write if the file ended at ``at`` now: a DataEnd record, the summary (schemas,
+    channels, statistics, the index of every chunk so far), the footer and the closing magic, so that readers
+    open the file by its index (rosbags reads an unindexed file only if its messages are in time order).  ``w``
+    is left as it was: its chunk in progress must be empty (flushed), and ``finish`` runs on a copy whose
+    stream, record builder and summary offsets are its own.  An mcap version whose writer is built otherwise
+    gets a summary-less end (DataEnd, footer, magic): still a complete file."""
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import DataEnd, Footer
+
+    tail = _Tail(at)
+    if all(hasattr(w, f"_Writer__{a}") for a in ("stream", "record_builder", "summary_offsets")):
+        c = copy.copy(w)
+        c._Writer__stream, c._Writer__record_builder, c._Writer__summary_offsets = tail, RecordBuilder(), []
+        c.finish()
+        return bytes(tail.data)
+    b = RecordBuilder()
+    DataEnd(data_section_crc=0).write(b)  # 0: no CRC computed
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(b)  # no summary: readers scan the data
+    return bytes(b.end()) + MAGIC
+
+
+class DiskFullError(OSError):
+    """The bag's disk has no space left: the message names the disk and how far the bag goes."""
+
+
+class _SealedFile:
+    """The bag's file as the MCAP writer sees it (``write``, ``tell``, ``flush``): unbuffered, every write
+    complete, and after :meth:`seal` followed by a provisional end that the next write overwrites."""
+
+    def __init__(self, path: Path) -> None:
+        self._f = path.open("xb", buffering=0)
+        self._pos = 0  # where the data ends (the MCAP writer's offsets)
+        self._sealed_at: int | None = None  # data end of the last seal: the file is complete up to there
+        self._end = b""  # the provisional end written there
+
+    def write(self, data) -> int:
+        if self._sealed_at is not None:
+            self._f.seek(self._pos)  # over the provisional end
+        view = memoryview(data)
+        while view:  # an unbuffered write may be short (a full disk): finish it, or raise
+            view = view[self._f.write(view):]
+        self._pos += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self._pos
+
+    def flush(self) -> None:
+        pass  # unbuffered
+
+    def seal(self, end: bytes) -> None:
+        """End the file here with ``end`` (the provisional end): a complete file up to the data written so far."""
+        self._f.seek(self._pos)
+        self.write_raw(end)
+        self._f.truncate()
+        self._sealed_at, self._end = self._pos, end
+
+    def write_raw(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            view = view[self._f.write(view):]
+
+    def roll_back(self) -> None:
+        """After a failed write: back to the last seal (truncating frees the space the provisional end needs)."""
+        if self._sealed_at is None:
+            return
+        self._f.truncate(self._sealed_at)
+        self._pos = self._sealed_at
+        self.seal(self._end)
+
+    def close(self) -> None:
+        self._f.truncate(self._f.tell())  # nothing after the file's own end
+        self._f.close()
+
+
+def mount_point(path: Path) -> Path:
+    """The mount point of the file system that holds ``path`` (what a 'disk full' message names)."""
+    p = path.resolve()
+    dev = p.stat().st_dev if p.exists() else p.parent.stat().st_dev
+    while p.parent != p and p.parent.stat().st_dev == dev:
+        p = p.parent
+    return p
+
+
 @dataclass
 class _Topic:
     channel: int
@@ -101,17 +212,20 @@ class BagWriter:
         self.path = self.folder / (self.file_name or f"{self.folder.name}_0.mcap")
         if self.path.exists() or (self.folder / "metadata.yaml").exists():
             raise FileExistsError(f"{self.folder}: already holds a bag; give a new folder")
-        self._file = self.path.open("wb")
         kind = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
         if self.compression not in kind:
             raise ValueError(f"compression {self.compression!r}: expected one of {sorted(kind)}")
+        self._file = _SealedFile(self.path)
         self._w = Writer(self._file, chunk_size=self.chunk_size, compression=kind[self.compression],
                          enable_data_crcs=True)  # a closed bag's every byte is covered by a CRC
-        self._w.start(profile=Profile.ROS2, library="lane_change_sim bag_writer")
         self._schemas: dict[str, int] = {}
         self.start_ns: int | None = None
         self.end_ns = 0
+        self.flushed_ns: int | None = None  # the last message time the file holds for certain
         self.closed = False
+        self.failed: DiskFullError | None = None
+        self._guard(self._w.start, profile=Profile.ROS2, library="lane_change_sim bag_writer")
+        self._guard(self._seal)
         self._write_metadata()
 
     def add_topic(self, topic: str, msgtype: str, qos: list[dict[str, Any]] | None = None) -> None:
@@ -120,38 +234,70 @@ class BagWriter:
         if topic in self.topics:
             return
         if msgtype not in self._schemas:
-            self._schemas[msgtype] = self._w.register_schema(msgtype, SchemaEncoding.ROS2, msgdef(msgtype).encode())
+            self._schemas[msgtype] = self._guard(self._w.register_schema, msgtype, SchemaEncoding.ROS2,
+                                                 msgdef(msgtype).encode())
         qos = qos or [qos_profile()]
-        ch = self._w.register_channel(topic, MessageEncoding.CDR, self._schemas[msgtype],
-                                      metadata={"offered_qos_profiles": yaml.safe_dump(qos, sort_keys=False).strip()})
+        ch = self._guard(self._w.register_channel, topic, MessageEncoding.CDR, self._schemas[msgtype],
+                         metadata={"offered_qos_profiles": yaml.safe_dump(qos, sort_keys=False).strip()})
         self.topics[topic] = _Topic(ch, msgtype, qos, typestore().hash_rihs01(msgtype))
+
+    def _guard(self, write, *args, **kwargs) -> Any:
+        """``write(*args, **kwargs)``, a write of the file; on a full disk go back to the last seal (the file
+        stays complete up to it) and raise :class:`DiskFullError` naming the disk; every later write is
+        refused the same way."""
+        if self.failed is not None:
+            raise self.failed
+        try:
+            return write(*args, **kwargs)
+        except OSError as exc:
+            if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+                raise
+            self._file.roll_back()
+            upto = "nothing" if self.flushed_ns is None else f"the run up to t = {(self.flushed_ns - (self.start_ns or 0)) * 1e-9:.2f} s"
+            self.failed = DiskFullError(exc.errno, f"{self.path}: no space left on the disk {mount_point(self.path)} "
+                                                   f"({exc.strerror}); the bag holds {upto} and is readable as it is")
+            raise self.failed from None
+
+    def _seal(self) -> None:
+        """Write the chunk in progress and end the file after it with the summary so far (see ``_SealedFile``)."""
+        self._w.flush()
+        self._file.seal(_provisional_end(self._w, self._file.tell()))
 
     def write(self, topic: str, t_ns: int, data: bytes) -> None:
         tp = self.topics[topic]
-        self._w.add_message(tp.channel, log_time=t_ns, publish_time=t_ns, data=data, sequence=tp.count)
+        self._guard(self._w.add_message, tp.channel, log_time=t_ns, publish_time=t_ns, data=data, sequence=tp.count)
         tp.count += 1
         self.start_ns = t_ns if self.start_ns is None else min(self.start_ns, t_ns)
         self.end_ns = max(self.end_ns, t_ns)
 
     def add_metadata(self, name: str, values: dict[str, Any]) -> None:
         """An MCAP metadata record (string values), written at once so that it survives a crash."""
-        self._w.add_metadata(name, {str(k): v if isinstance(v, str) else json.dumps(v, sort_keys=True)
-                                    for k, v in values.items()})
+        self._guard(self._w.add_metadata, name, {str(k): v if isinstance(v, str) else json.dumps(v, sort_keys=True)
+                                                 for k, v in values.items()})
+        self._guard(self._seal)
 
     def flush(self) -> None:
-        """Write the chunk in progress and bring metadata.yaml up to date with it."""
-        self._w.flush()
+        """Write the chunk in progress, end the file there (readable as it is) and bring metadata.yaml up to
+        date with it."""
+        self._guard(self._seal)
+        self.flushed_ns = self.end_ns
         self._write_metadata()
 
     def close(self) -> None:
+        """Finish the file (summary and index); after a full disk, keep it as the last seal left it."""
         if self.closed:
             return
-        info = self._info()
-        self._w.add_metadata("rosbag2", {"serialized_metadata": yaml.safe_dump(info, sort_keys=False)})
-        self._w.finish()
-        self._file.close()
         self.closed = True
-        self._write_metadata()
+        if self.failed is None:
+            info = self._info()
+            try:
+                self._guard(self._w.add_metadata, "rosbag2", {"serialized_metadata": yaml.safe_dump(info, sort_keys=False)})
+                self._guard(self._w.finish)
+            except DiskFullError:
+                pass  # rolled back to the last seal: readable, with the summary of that moment
+        self._file.close()
+        if self.failed is None:  # else the last flush's metadata.yaml describes the file exactly
+            self._write_metadata()
 
     def _info(self) -> dict[str, Any]:
         start = self.start_ns or 0
@@ -171,9 +317,15 @@ class BagWriter:
         }
 
     def _write_metadata(self) -> None:
+        """metadata.yaml rewritten atomically; on a full disk the previous one stays (it describes less)."""
         tmp = self.folder / "metadata.yaml.tmp"
-        tmp.write_text(yaml.safe_dump({"rosbag2_bagfile_information": self._info()}, sort_keys=False))
-        tmp.replace(self.folder / "metadata.yaml")
+        try:
+            tmp.write_text(yaml.safe_dump({"rosbag2_bagfile_information": self._info()}, sort_keys=False))
+            tmp.replace(self.folder / "metadata.yaml")
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+                raise
 
     def __enter__(self) -> "BagWriter":
         return self

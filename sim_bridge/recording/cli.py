@@ -35,6 +35,9 @@ def _info(a: argparse.Namespace) -> int:
             print(f"metadata {name}: " + ", ".join(f"{k}={v}" for k, v in sorted(values.items())))
     for f, n in contents.truncated.items():
         print(f"warning: {f} ends early (not closed by its recorder); {n} messages read; `bag_tools reindex` completes it")
+    for f, n in contents.unindexed.items():
+        print(f"note: {f} was not closed by its recorder: it ends at the recorder's last flush ({n} messages), "
+              "readable as it is but without a summary or index; `bag_tools reindex` adds them")
     return 0
 
 

@@ -26,6 +26,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String
 
+from policy_tools.lifetime import die_with_parent
 from sim_bridge.core.vehicle import VehicleState
 
 #: reliable, keep-last 1000: replies from several publishers on one topic must not overwrite each other, and
@@ -67,8 +68,10 @@ def refuse_a_second_run(node: Node, topic: str, what: str, wait_s: float = 1.5) 
 
 
 def publisher_nodes(node: Node, topic: str) -> list[str]:
-    """The fully qualified names of the nodes publishing ``topic`` (from the DDS graph)."""
-    return sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in node.get_publishers_info_by_topic(topic)})
+    """The fully qualified names of the nodes publishing ``topic`` (from the DDS graph; a publisher whose node
+    has not been discovered yet is 'a node not yet named in the graph')."""
+    names = {f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in node.get_publishers_info_by_topic(topic)}
+    return sorted("a node not yet named in the graph" if "_NODE_NAME_UNKNOWN_" in n else n for n in names)
 
 
 def dt_to_ns(dt: float) -> int:
@@ -115,6 +118,21 @@ def from_odometry(m: Odometry, accel: tuple[float, float] = (0.0, 0.0)) -> Vehic
                         accel[0], accel[1], yaw)
 
 
+def foreign_data(m: Odometry | AccelStamped, role: str) -> str | None:
+    """Why a message on one of ``role``'s run topics cannot be this run's (a non-finite number, another
+    vehicle's frame), or None: a stray publisher's data must end the run, not steer it."""
+    if isinstance(m, Odometry):
+        p, q, v = m.pose.pose.position, m.pose.pose.orientation, m.twist.twist.linear
+        fields = {"pose.position.x": p.x, "pose.position.y": p.y, "pose.orientation.z": q.z,
+                  "pose.orientation.w": q.w, "twist.linear.x": v.x, "twist.linear.y": v.y}
+        if m.child_frame_id != f"{role}/base_link":
+            return f"child_frame_id {m.child_frame_id!r} is not {role}/base_link"
+    else:
+        fields = {"accel.linear.x": m.accel.linear.x, "accel.linear.y": m.accel.linear.y}
+    bad = [f"{k} = {v!r}" for k, v in fields.items() if not math.isfinite(v)]
+    return ", ".join(bad) + " (not finite)" if bad else None
+
+
 def accel_msg(ax: float, ay: float, k: int, dt_ns: int, frame: str = "map") -> AccelStamped:
     m = AccelStamped()
     m.header.stamp = stamp(k, dt_ns)
@@ -158,9 +176,13 @@ def watch_clock(node: Node, on_stop: Callable[[str], None]) -> None:
                       "stopped and this node ends", 1.0, 600.0)
     first = declare(node, "first_clock_timeout_s", 120.0, "wall time to wait for the first /clock (the core may "
                     "start later on another host)", 1.0, 86400.0)
+    seen_file = declare(node, "first_clock_file", "", "a file created when the first /clock arrives, for a "
+                        "launcher that waits for a core on another host ('' = none)")
     state = {"last": None, "done": False, "checked": time.monotonic(), "created": time.monotonic()}
 
     def on_clock(_msg: Clock) -> None:
+        if state["last"] is None and seen_file:
+            write_file(node, seen_file)
         state["last"] = time.monotonic()
 
     def check() -> None:
@@ -250,6 +272,17 @@ class GettingReady:
         self.pub.publish(self._status("ready"))
 
 
+def write_file(node: Node, path: str, text: str = "") -> bool:
+    """Write a small file for the launcher (a mark, stats, a fault); a disk that refuses it is logged, not raised."""
+    try:
+        with open(path, "w") as f:
+            f.write(text)
+    except OSError as exc:
+        node.get_logger().error(f"could not write {path}: {exc.strerror}")
+        return False
+    return True
+
+
 def json_msg(obj: Any) -> String:
     return String(data=json.dumps(obj, sort_keys=True))
 
@@ -278,6 +311,8 @@ def declare(node: Node, name: str, default: Any, description: str, lo: float | N
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise StartupError(f"{where} is {value!r}, expected a number")
         value = float(value)
+        if not math.isfinite(value) and not (math.isnan(value) and math.isnan(default)):  # NaN default: 'unset'
+            raise StartupError(f"{where} is {value}: expected a finite number")
         if lo is not None and not lo <= value <= hi:
             raise StartupError(f"{where} is {value}, outside its range [{lo}, {hi}]")
     if choices and value not in choices:
@@ -301,9 +336,10 @@ def executor():
 
 
 def run(make: Callable[[], Node], argv: list[str] | None = None) -> int:
-    """rclpy main: spin until Ctrl-C, SIGTERM or the node asks to stop; returns the node's exit code.
+    """rclpy main: spin until Ctrl-C, SIGTERM, SIGHUP or the node asks to stop; returns the node's exit code.
+    A node started by run_scenario.sh (``LCS_LAUNCHER_PID``) gets SIGTERM when the script dies, however it died.
 
-    SIGINT and SIGTERM only ask the loop to stop (rclpy's own handlers raise wherever the signal lands, and
+    SIGINT, SIGTERM and SIGHUP only ask the loop to stop (rclpy's own handlers raise wherever the signal lands, and
     a second one, as a terminal and ``timeout`` both send on Ctrl-C, then escaped as a traceback)."""
     from rclpy.signals import SignalHandlerOptions
 
@@ -313,8 +349,10 @@ def run(make: Callable[[], Node], argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_CODES["error"]
     stop: list[int] = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # a closed terminal too: a clean stop, bag closed
         signal.signal(sig, lambda signum, _frame: stop.append(signum))
+    if os.environ.get("LCS_LAUNCHER_PID", "").isdigit():  # started by run_scenario.sh: end with it, killed or not
+        die_with_parent(signal.SIGTERM, int(os.environ["LCS_LAUNCHER_PID"]))
     code = 0
     node = None
     try:
@@ -334,7 +372,8 @@ def run(make: Callable[[], Node], argv: list[str] | None = None) -> int:
         code = getattr(node, "exit_code", None) or 0
     finally:
         if node is not None:
-            node.destroy_node()
+            node.destroy_node()  # it may still find a fault (a recorder whose disk is full as it closes the bag)
+            code = getattr(node, "exit_code", None) or code
         if rclpy.ok():
             rclpy.try_shutdown()
     return code

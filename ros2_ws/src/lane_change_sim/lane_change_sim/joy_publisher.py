@@ -2,8 +2,9 @@
 
 Reads the gamepad through pygame (SDL, no window: ``SDL_VIDEODRIVER=dummy``) and publishes its state
 at ``rate`` Hz with the ROS ``joy`` driver's conventions: axes in [-1, 1] with up and left positive,
-buttons 0/1.  It waits for a gamepad to be plugged in, and stops publishing when it is unplugged (the
-teleop node then falls back after its input timeout).
+buttons 0/1.  With no gamepad at start it refuses to start (exit 2, saying so), unless
+``wait_for_gamepad`` is true; it stops publishing when the gamepad is unplugged (the teleop node then falls
+back after its input timeout) and goes on when it is plugged in again.
 """
 from __future__ import annotations
 
@@ -36,6 +37,7 @@ class JoyPublisher(Node):
         super().__init__("joy_publisher")
         self.index = declare(self, "device", 0, "gamepad index (0 = the first one SDL finds)", 0, 15)
         rate = declare(self, "rate", 20.0, "publishing rate, Hz", 1.0, 200.0)
+        wait = declare(self, "wait_for_gamepad", False, "with no gamepad at start, wait for one (else refuse to start)")
         try:
             import pygame
         except ImportError:
@@ -50,6 +52,9 @@ class JoyPublisher(Node):
         self.create_timer(1.0 / rate, self._tick, clock=steady)
         self.create_timer(1.0, self._connect, clock=steady)
         self._connect()
+        if self.stick is None and not wait:
+            raise StartupError(f"no gamepad {self.index} found (SDL sees {pygame.joystick.get_count()}): plug one in "
+                               "and start again, drive with --input keyboard, or set wait_for_gamepad:=true")
 
     def _connect(self) -> None:
         if self.stick is not None:

@@ -9,7 +9,11 @@ sha256, parameters) and the scenario's arguments go in as MCAP metadata records 
 
 The bag is flushed every ``flush_period_s`` of simulation time (and every 2 s of wall time), so a
 killed recorder leaves a bag readable up to the last flush (``bag_tools reindex`` completes it).
-SIGINT / SIGTERM and the end of the run close it cleanly.  Once subscribed to every topic named in
+The file is complete at every flush (readable by rosbags, mcap, ros2 bag without a repair), so nothing
+that kills the recorder loses more than the messages since the last flush.  SIGINT / SIGTERM / SIGHUP and
+the end of the run close it cleanly (with its summary).  A full disk stops the recording: the bag stays
+readable up to its last flush, and the recorder exits with ``DISK_FULL`` (28), which run_scenario.sh turns
+into a fault of the run naming the disk.  Once subscribed to every topic named in
 ``required_topics`` and a message of each has arrived, it reports on ``/observers/ready``; the clock can
 hold step 0 (repeating it) until then, so the bag holds step 0 of every topic.
 """
@@ -26,10 +30,12 @@ from rclpy.clock import ClockType
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from sim_bridge.recording.bag_writer import BagWriter, header_stamp_ns, qos_profile
+from sim_bridge.recording.bag_writer import BagWriter, DiskFullError, header_stamp_ns, qos_profile
 
 from .common import StartupError, declare, report_ready, run, stop_on_run_end
 
+#: the exit status of a recorder whose disk is full (ENOSPC is 28)
+DISK_FULL = 28
 #: topics whose JSON payload also goes into the bag's metadata records, by record name
 METADATA_TOPICS = {"/run/initial_conditions": "run", "/lkv/driver_info": "lkv_driver", "/lcv/driver_info": "lcv_driver"}
 
@@ -111,8 +117,19 @@ class McapRecorder(Node):
                                                         qos, raw=True)
             self.get_logger().info(f"recording {topic} ({msgtype})")
 
+    def _disk_full(self, exc: DiskFullError) -> None:
+        if self.exit_code != DISK_FULL:
+            self.get_logger().error(f"disk full: {exc.strerror}; recording stops")
+            self.exit_code = DISK_FULL
+
     def _on(self, topic: str, msgtype: str, data: bytes) -> None:
-        if self.bag.closed:
+        try:
+            self._record(topic, msgtype, data)
+        except DiskFullError as exc:
+            self._disk_full(exc)
+
+    def _record(self, topic: str, msgtype: str, data: bytes) -> None:
+        if self.bag.closed or self.bag.failed:
             return
         now = self.get_clock().now().nanoseconds
         t = header_stamp_ns(msgtype, data)
@@ -137,11 +154,16 @@ class McapRecorder(Node):
         self.dirty = False
 
     def _wall_flush(self) -> None:
-        if self.dirty and not self.bag.closed:
-            self._flush()
+        if self.dirty and not self.bag.closed and not self.bag.failed:
+            try:
+                self._flush()
+            except DiskFullError as exc:
+                self._disk_full(exc)
 
     def destroy_node(self) -> None:
         self.bag.close()
+        if self.bag.failed is not None:  # the disk filled up, mid-run or as the bag's summary was written
+            self._disk_full(self.bag.failed)
         self.get_logger().info(f"closed {self.bag.folder}: {self.received} messages")
         super().destroy_node()
 

@@ -39,8 +39,10 @@ from .common import (
     StartupError,
     declare,
     dt_to_ns,
+    foreign_data,
     from_odometry,
     json_msg,
+    publisher_nodes,
     refuse_a_second_run,
     run,
     stamp,
@@ -104,14 +106,31 @@ class ScenarioSupervisor(Node):
         for r in ROLES:
             self.create_subscription(DiagnosticArray, f"/{r}/driver_status", lambda d, r=r: self._on_driver(r, d), RELIABLE)
 
+    def _refused(self, role: str, topic: str, m: Odometry | AccelStamped) -> bool:
+        """End the run as a fault if ``m`` on /role/topic cannot be this run's data (see ``foreign_data``)."""
+        why = foreign_data(m, role)
+        if why is None:
+            return False
+        if self.exit_code is None:
+            name = f"/{role}/{topic}"
+            senders = ", ".join(publisher_nodes(self, name)) or "an unknown node"
+            self._finish("fault", self.k, f"foreign data on {name} at t = {self.k * self.cfg.dt:.2f} s: {why}; "
+                         f"published by {senders}", node=name)
+        return True
+
     def _on_cmd(self, role: str, m: AccelStamped) -> None:
-        self.cmds[role] = Command(m.accel.linear.x, m.accel.linear.y)
+        if not self._refused(role, "cmd", m):
+            self.cmds[role] = Command(m.accel.linear.x, m.accel.linear.y)
 
     def _on_accel(self, role: str, m: AccelStamped) -> None:
+        if self._refused(role, "accel", m):
+            return
         self.accels[role][step_of(m.header.stamp, self.dt_ns)] = (m.accel.linear.x, m.accel.linear.y)
         self._advance()
 
     def _on_odom(self, role: str, m: Odometry) -> None:
+        if self._refused(role, "odom", m):
+            return
         k = step_of(m.header.stamp, self.dt_ns)
         if k < self.k and self.trace.t:
             self._status(k)  # a repeated step: repeat the answer
@@ -165,19 +184,27 @@ class ScenarioSupervisor(Node):
             summary["end_reason"], summary["fault"], summary["node"] = "fault", message, node
         if self.driver_events:
             summary["driver_events"] = self.driver_events
-        if self.out:
-            Path(self.out).mkdir(parents=True, exist_ok=True)
-            try:  # the first judge of the run writes it: the launcher may have found a fault first
-                with open(Path(self.out) / "summary.json", "x") as f:
-                    f.write(json.dumps(summary, indent=2, sort_keys=True))
-            except FileExistsError:
-                self.get_logger().warning(f"{self.out}/summary.json exists already (the launcher judged the run); "
-                                          "not overwritten")
+        written = self._write_summary(summary) if self.out else True
         off = f" (the {self.trace.off_road.upper()} left the road)" if reason == "off_road" else ""
         msg = message or f"run ended: {reason} at t = {k * self.cfg.dt:.2f} s{off}"
         self._status(k, reason, msg)
         self.get_logger().info(msg)
-        self.exit_code = EXIT_CODES[reason]
+        self.exit_code = EXIT_CODES[reason] if written else EXIT_CODES["fault"]
+
+    def _write_summary(self, summary: dict) -> bool:
+        """Write ``out``/summary.json unless a judge wrote it first; False (logged) if the disk refuses it."""
+        path = Path(self.out) / "summary.json"
+        try:  # the first judge of the run writes it: the launcher may have found a fault first
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with open(path, "x") as f:
+                f.write(json.dumps(summary, indent=2, sort_keys=True))
+        except FileExistsError:
+            self.get_logger().warning(f"{path} exists already (the launcher judged the run); not overwritten")
+        except OSError as exc:  # a full or read-only disk: the run's result is on the terminal, not in the file
+            path.unlink(missing_ok=True)
+            self.get_logger().error(f"could not write {path}: {exc.strerror} (the run ended: {summary['end_reason']})")
+            return False
+        return True
 
     def _markers(self, s, k: int) -> MarkerArray:
         arr = MarkerArray()

@@ -17,7 +17,6 @@ from __future__ import annotations
 import json
 import os
 import time
-from pathlib import Path
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
@@ -43,6 +42,7 @@ from .common import (
     status_msg,
     status_state,
     step_of,
+    write_file,
 )
 
 OWNERS = {"lkv/odom": "/lkv/vehicle_dynamics", "lcv/odom": "/lcv/vehicle_dynamics", "lkv/accel": "/lkv/vehicle_dynamics",
@@ -86,7 +86,7 @@ class SimClock(Node):
                                                     "uses this ROS domain ('' = none)")
         refuse_a_second_run(self, "/clock", "sim_clock")
         if ready_file:
-            Path(ready_file).touch()
+            write_file(self, ready_file)
         self.pub = self.create_publisher(Clock, "/clock", RELIABLE)
         self.status_pub = self.create_publisher(DiagnosticArray, "/sim_clock/status", RELIABLE)
         for r in ROLES:
@@ -188,7 +188,7 @@ class SimClock(Node):
         if self.k == 0:
             self.first_tick = time.monotonic()
             if self.moving_file:
-                Path(self.moving_file).touch()
+                write_file(self, self.moving_file)
         self.k += 1
         self.last_tick = time.monotonic()
         self.waiting_since = self.last_tick
@@ -197,9 +197,9 @@ class SimClock(Node):
     def destroy_node(self) -> None:
         if self.stats_file and self.k > 0:
             wall = self.last_tick - self.first_tick
-            Path(self.stats_file).write_text(json.dumps({"steps": self.k, "wall_s": wall, "steps_per_s": self.k / wall,
-                                                         "real_time_factor": self.k * self.dt / wall, "mode": self.mode,
-                                                         "hold_s": self.first_tick - self.created}))
+            write_file(self, self.stats_file, json.dumps({"steps": self.k, "wall_s": wall, "steps_per_s": self.k / wall,
+                                                    "real_time_factor": self.k * self.dt / wall, "mode": self.mode,
+                                                    "hold_s": self.first_tick - self.created}))
         super().destroy_node()
 
     def _watchdog(self) -> None:
@@ -263,7 +263,7 @@ class SimClock(Node):
         self.status_pub.publish(status_msg("sim_clock", "fault", msg, self.k, self.dt_ns,
                                            {**values, "node": ",".join(nodes)}))
         if self.fault_file:
-            Path(self.fault_file).write_text(json.dumps({"fault": msg, "node": ",".join(nodes)}))
+            write_file(self, self.fault_file, json.dumps({"fault": msg, "node": ",".join(nodes)}))
         self.exit_code = EXIT_CODES["fault"]
 
 

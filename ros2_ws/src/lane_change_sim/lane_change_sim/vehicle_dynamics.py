@@ -36,6 +36,7 @@ from .common import (
     accel_msg,
     declare,
     dt_to_ns,
+    foreign_data,
     publisher_nodes,
     run,
     status_msg,
@@ -113,6 +114,8 @@ class VehicleDynamics(Node):
 
     def _on_cmd(self, msg: AccelStamped) -> None:
         if self.model is None:
+            return
+        if foreign_data(msg, self.role):  # a stray publisher's NaN never enters the state (the supervisor ends the run)
             return
         k = step_of(msg.header.stamp, self.dt_ns)
         if self.fallback and k >= self.k - 1:  # the driver answers (at most a step late): it drives again
