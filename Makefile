@@ -26,7 +26,7 @@ demo: venv
 	$(BIN)/python -m sim_bridge.demo
 
 test: venv
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=30
 
 # Build the pip image on a private Docker engine and run it: one run and the compose set-up, checked against
 # the in-process core (docker/docker_test.sh; as root; prints a SKIP line and passes where no engine can start).
