@@ -116,7 +116,7 @@ class _Dask:
                     except (OSError, CancelledError, *_comm_errors()) as exc:
                         why = " ".join(str(exc).split())  # one line
                         raise SchedulerError(f"the Dask scheduler at {self.address} went away mid-run "
-                                             f"({type(exc).__name__}: {why}); nothing was written") from None
+                                             f"({type(exc).__name__}: {why})") from None
         finally:
             with suppress(Exception):
                 self.client.cancel(futures)

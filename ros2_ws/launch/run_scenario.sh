@@ -46,14 +46,16 @@ options:
   --realtime [SPEED]       pace the clock to the wall clock (default lockstep; with a human driver, 1.0)
   --network                discover peers on the network (sets ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET) and use
                            config/fastdds_network.xml (reliable samples resent after 50 ms, for lossy links)
-  --start-delay S          hold step 0 for S wall seconds so observers are discovered (default 2)
+  --start-delay S          hold step 0 for S wall seconds once every participant has answered it, so that other
+                           programs' subscribers are discovered (default 1; 2 with --network); the recorder and
+                           the viewer are waited for anyway
   --only GROUPS            start only some of: lkv (its dynamics and driver), lcv, core (clock and
                            supervisor), comma-separated; e.g. one host runs --only lkv, the other --only core,lcv
 EOF
 }
 
 LKV=sdp; LCV=sdp; LKV_POLICY=""; LCV_POLICY=""; SEED=0; CONDITION=nominal; OUT=""; DURATION=20.0
-DT=0.05; DECISION_DT=0.1; MODEL=point_mass; HUMAN_MODEL=ks; MODE=lockstep; SPEED=1.0; ONLY=all; START_DELAY=2.0
+DT=0.05; DECISION_DT=0.1; MODEL=point_mass; HUMAN_MODEL=ks; MODE=lockstep; SPEED=1.0; ONLY=all; START_DELAY=
 RECORD=1; RRD=1; RERUN=""; ARGS="$*"; INPUT=keyboard; JOY_PUBLISHER=1
 while [ $# -gt 0 ]; do
   case "$1" in  # an option that takes a value must have one (not the next option)
@@ -103,6 +105,7 @@ number_in() {  # OPTION VALUE LO HI: a finite decimal number in [LO, HI] (what t
 number_in --duration "$DURATION" 0.1 3600
 number_in --dt "$DT" 0.01 0.05
 number_in --decision-dt "$DECISION_DT" 0.01 1
+[ -n "$START_DELAY" ] || START_DELAY=$([ "${NETWORK:-0}" = 1 ] && echo 2.0 || echo 1.0)  # discovery over a link is slower
 number_in --start-delay "$START_DELAY" 0 60
 [ "$MODE" = realtime ] && number_in "--realtime SPEED" "$SPEED" 0.05 20
 if [ -n "${ROS_DOMAIN_ID:-}" ] && ! { [[ "$ROS_DOMAIN_ID" =~ ^[0-9]{1,3}$ ]] && [ "$ROS_DOMAIN_ID" -le 232 ]; }; then
@@ -290,7 +293,7 @@ if want core && [ -n "$RERUN" ]; then
   start rerun_bridge rerun_bridge -p "sink:=$RERUN" -p "out:=$OUT/live.rrd"
 fi
 if want core; then
-  start scenario_supervisor scenario_supervisor "${COMMON[@]}" -p "seed:=$SEED" -p "condition:=$CONDITION" \
+  start scenario_supervisor scenario_supervisor "${COMMON[@]}" -p "domain_checked:=true" -p "seed:=$SEED" -p "condition:=$CONDITION" \
     -p "t_max:=$DURATION" -p "decision_dt:=$DECISION_DT" -p "vehicle_model:=$MODEL" -p "out:=$OUT" \
     -p "lkv_model:=$LKV${LKV_POLICY:+:$LKV_POLICY}" -p "lcv_model:=$LCV${LCV_POLICY:+:$LCV_POLICY}"
 fi

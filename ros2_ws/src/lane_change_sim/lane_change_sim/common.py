@@ -56,7 +56,8 @@ def step_of(t: Time, dt_ns: int) -> int:
 def refuse_a_second_run(node: Node, topic: str, what: str, wait_s: float = 1.5) -> None:
     """Stop at start (before publishing anything) when another run's ``what`` already publishes ``topic``
     on this ROS domain: two runs on one domain would mix their messages.  (A participant killed with
-    SIGKILL stays in the DDS graph until its lease runs out, 20 s with Fast DDS.)"""
+    SIGKILL stays in the DDS graph until its lease runs out, 20 s with Fast DDS.)  ``wait_s`` is how long
+    discovery gets to find the others; 0 checks what is known at once (the domain was checked already)."""
     end = time.monotonic() + wait_s  # discovery (its own threads) finds the domain's other participants
     while time.monotonic() < end and not node.count_publishers(topic):
         time.sleep(0.05)

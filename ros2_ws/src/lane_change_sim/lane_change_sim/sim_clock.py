@@ -61,7 +61,7 @@ class SimClock(Node):
         self.startup_timeout = declare(self, "startup_timeout_s", 60.0, "wall time to wait for the first step", 1.0, 3600.0)
         self.prepare_timeout = declare(self, "prepare_timeout_s", 900.0, "wall time step 0 waits for a driver that "
                                        "says it is getting ready (solving its policy on first use)", 1.0, 86400.0)
-        self.hold_start = declare(self, "hold_start_s", 2.0, "wall time step 0 is held so that observers "
+        self.hold_start = declare(self, "hold_start_s", 1.0, "wall time step 0 is held so that observers "
                                   "(recorders, viewers, tests) are discovered before the run moves", 0.0, 60.0)
         self.t_max = declare(self, "t_max", 20.0, "simulated time limit, s (a safety net: the supervisor ends runs)", 0.1, 3600.0)
         observers = declare(self, "await_observers", "", "comma-separated observer nodes (mcap_recorder, "
