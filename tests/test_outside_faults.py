@@ -256,13 +256,13 @@ def test_a_host_without_a_core_says_what_it_waits_for_and_fails(tmp_path):
     every 15 s that it waits for the core's clock, and ends with exit 20 saying that no clock came."""
     env = ros_env()
     params = tmp_path / "params.yaml"
-    params.write_text(yaml.safe_dump({"/**": {"ros__parameters": {"first_clock_timeout_s": 20.0}}}))
+    params.write_text(yaml.safe_dump({"/**": {"ros__parameters": {"first_clock_timeout_s": 16.0}}}))
     t0 = time.monotonic()
     r = subprocess.run(["bash", str(SCRIPT), "--only", "lkv", "--no-rrd", "--out", str(tmp_path / "run")],
                        env={**env, "PARAMS_FILE": str(params)}, capture_output=True, text=True, timeout=180)
     assert r.returncode == 20, r.stderr
     assert "still waiting for the core host's clock (sim_clock) on ROS_DOMAIN_ID=" in r.stderr, r.stderr
-    assert "no /clock within 20 s (first_clock_timeout_s)" in r.stderr, r.stderr
+    assert "no /clock within 16 s (first_clock_timeout_s)" in r.stderr, r.stderr
     assert time.monotonic() - t0 < 120
     assert not _gone(env["ROS_DOMAIN_ID"], 15)
 

@@ -53,13 +53,22 @@ def step_of(t: Time, dt_ns: int) -> int:
     return round((t.sec * 1_000_000_000 + t.nanosec) / dt_ns)
 
 
-def refuse_a_second_run(node: Node, topic: str, what: str, wait_s: float = 1.5) -> None:
+#: more time for a discovered node's publishers to show (see ``refuse_a_second_run``)
+EXTRA_DISCOVERY_S = 3.0
+
+
+def refuse_a_second_run(node: Node, topic: str, what: str, wait_s: float = 2.0) -> None:
     """Stop at start (before publishing anything) when another run's ``what`` already publishes ``topic``
     on this ROS domain: two runs on one domain would mix their messages.  (A participant killed with
     SIGKILL stays in the DDS graph until its lease runs out, 20 s with Fast DDS.)  ``wait_s`` is how long
-    discovery gets to find the others; 0 checks what is known at once (the domain was checked already)."""
+    discovery gets to find the others (0: check what is known at once, the domain was checked already);
+    once another node is seen, its endpoints get up to ``EXTRA_DISCOVERY_S`` more to show ``topic``
+    (on a busy machine a participant is discovered well before its publishers)."""
     end = time.monotonic() + wait_s  # discovery (its own threads) finds the domain's other participants
+    extended = False
     while time.monotonic() < end and not node.count_publishers(topic):
+        if not extended and len(node.get_node_names()) > 1:
+            extended, end = True, max(end, time.monotonic() + EXTRA_DISCOVERY_S)
         time.sleep(0.05)
     if node.count_publishers(topic):
         domain = os.environ.get("ROS_DOMAIN_ID", "0")

@@ -91,7 +91,7 @@ class ScenarioSupervisor(Node):
         self.marker_pub = self.create_publisher(MarkerArray, "/run/markers", RELIABLE)
         checked = declare(self, "domain_checked", False, "the launcher's clock has made sure that no other run uses "
                           "this ROS domain (no discovery wait here)")
-        refuse_a_second_run(self, "/run/initial_conditions", "scenario_supervisor", 0.0 if checked else 1.5)
+        refuse_a_second_run(self, "/run/initial_conditions", "scenario_supervisor", 0.0 if checked else 2.0)
         init_pub = self.create_publisher(String, "/run/initial_conditions", LATCHED)
         init_pub.publish(json_msg({"seed": self.seed, "condition": condition, "lane_width": self.cfg.lane_width,
                                    "shoulder": self.cfg.shoulder,
