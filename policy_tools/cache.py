@@ -2,8 +2,9 @@
 
 ``make``, ``run_scenario.sh``, ``ros2 run``, a container and plain Python all use the same folder:
 ``$LANE_CHANGE_CACHE`` if set, else ``$XDG_CACHE_HOME/lane_change_sim``, else
-``~/.cache/lane_change_sim``.  It holds ``policies/`` (default policies, solved on first use) and
-``numba/`` (the solver's and the look-up's compiled kernels: ``NUMBA_CACHE_DIR``, unless already set).
+``~/.cache/lane_change_sim``.  It holds ``policies/`` (default policies, solved on first use),
+``numba/`` (the solver's and the look-up's compiled kernels: ``NUMBA_CACHE_DIR``, unless already set) and
+``tracks/`` (driving-data files as read, so that a command does not parse them again: see ``data/parsed``).
 Deleting the folder is always safe: everything in it is made again when needed.
 """
 from __future__ import annotations

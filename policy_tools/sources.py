@@ -13,6 +13,7 @@ from .data.commonroad import read_commonroad
 from .data.dedup import Candidate, deduplicate, file_groups, fingerprint
 from .data.interactions import ExtractSettings, Interaction, extract_interactions
 from .data.ngsim import read_ngsim
+from .data.parsed import read_cached
 from .data.tracks import DataError
 from .npzfile import sha256_of
 
@@ -68,9 +69,10 @@ def collect(ngsim: list[str], commonroad: list[str], settings: ExtractSettings =
             scene, report = read_bag_scene(path)
             fmt, digest = "rosbag2/mcap", ",".join(sha256_of(f) for f in bag_files(path))
         else:
-            scene, report = read_ngsim(path) if kind == "ngsim" else read_commonroad(path)
+            read = read_ngsim if kind == "ngsim" else read_commonroad
+            digest = sha256_of(path) if Path(path).is_file() else ""  # a missing file: the reader says so
+            scene, report = read_cached(path, digest, read) if digest else read(path)
             fmt = f"commonroad/{scene.version}" if kind == "commonroad" else f"ngsim/{scene.layout}"
-            digest = sha256_of(path)
         prints = {vid: fingerprint(tr, scene.dt) for vid, tr in scene.tracks.items()}
         file_prints.append(prints)
         found, counts = extract_interactions(scene, settings)

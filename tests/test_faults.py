@@ -170,12 +170,10 @@ CASES = [(k, f) for k in KINDS for f in FAULTS]
 
 @pytest.fixture(scope="module")
 def matrix(request, tmp_path_factory) -> dict[tuple[str, str], Result]:
-    """Every selected case of the matrix, run three at a time (more only slow their start-ups), the longest first (a stopped participant, then
-    the observers' runs, which go on to their end) so that no long case is left alone at the end."""
+    """Every selected case of the matrix, run three at a time (more only slows their start-ups down)."""
     root = tmp_path_factory.mktemp("faults")
     selected = [(i.callspec.params["kind"], i.callspec.params["fault"]) for i in request.session.items
                 if getattr(i, "originalname", "") == "test_fault"]
-    selected.sort(key=lambda c: (c[1] != "SIGSTOP 10 s", c[0] not in OBSERVERS, c[1] == "crash at start"))
     with ThreadPoolExecutor(max_workers=3) as pool:
         futures = {case: pool.submit(run_case, *case, root) for case in selected}
         results = {case: f.result() for case, f in futures.items()}

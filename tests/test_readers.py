@@ -165,3 +165,29 @@ def test_tpm_samples_are_mirrored_and_physical(data_dir):
     assert np.median(s.y_rel) > 0.5  # the LCV approaches from +Y after mirroring
     assert np.all(np.abs(s.opp_ax) < 5) and np.all(np.abs(s.opp_ay) < 3)
     assert np.all(s.x_rel > 0)  # the LKV is the follower
+
+
+def test_parsed_files_come_back_from_the_cache_and_a_broken_entry_is_read_again(tmp_path, data_dir, monkeypatch):
+    """The readers' results are kept in the cache's tracks/ (a command then skips commonroad-io's 9 s): the
+    second read returns the same interactions and provenance as the first, from the cache, and a broken
+    entry (a killed writer, another version's pickle) is read from the file again and replaced."""
+    import pickle
+
+    from policy_tools.sources import collect
+
+    monkeypatch.setenv("LANE_CHANGE_CACHE", str(tmp_path / "cache"))
+    files = [str(data_dir / "commonroad_ngsim" / "USA_US101-10_1_T-1.xml")]
+    first = collect([], files)
+    entries = list((tmp_path / "cache" / "tracks").glob("*.pkl"))
+    assert len(entries) == 1 and len(first.interactions) > 0
+    stamp = entries[0].stat().st_mtime_ns
+    again = collect([], files)
+    assert entries[0].stat().st_mtime_ns == stamp  # read from the cache, not written again
+    entries[0].write_bytes(b"not a pickle")
+    repaired = collect([], files)
+    for c in (again, repaired):
+        assert c.records == first.records and c.groups == first.groups
+        assert [(i.lcv_id, i.lkv_id, i.t_cross) for i in c.interactions] == \
+            [(i.lcv_id, i.lkv_id, i.t_cross) for i in first.interactions]
+    scene, report = pickle.loads(entries[0].read_bytes())  # the entry was written again, whole
+    assert report.used == first.records[0]["rows_used"]
