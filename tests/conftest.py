@@ -2,6 +2,9 @@
 from __future__ import annotations
 
 import os
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -11,6 +14,26 @@ os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
 
 REPO = Path(__file__).resolve().parent.parent
 DATA = Path(os.environ.get("LANE_CHANGE_DATA", REPO.parent / "shared" / "data"))
+
+
+#: the cached policies the tests use (neutral, then the characters of Figs. 6-9), as `policy-tools prepare` takes them
+PREPARE = (["lkv", "lcv"], ["lkv=conservative", "lcv=conservative"], ["lkv=aggressive", "lcv=aggressive"])
+
+
+@pytest.fixture(scope="session", autouse=True)
+def policies_solved_in_the_background():
+    """On a fresh clone the tests' first uses of the default and character policies solve them one after the
+    other (about 80 s on 2 cores): `policy-tools prepare` solves them at the lowest priority while the first
+    tests run, on the CPU they leave idle.  A test that gets there first solves it itself (the writes are
+    atomic); the tests of solving on first use have caches of their own."""
+    tools = Path(sys.executable).parent / "policy-tools"
+    script = " && ".join(f"{tools} prepare --quiet {' '.join(p)}" for p in PREPARE)
+    job = subprocess.Popen(["nice", "-n", "19", "sh", "-c", script], stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL, start_new_session=True)
+    yield
+    if job.poll() is None:
+        os.killpg(job.pid, signal.SIGKILL)
+    job.wait()
 
 
 @pytest.fixture(scope="session")

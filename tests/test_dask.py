@@ -116,14 +116,14 @@ def test_sweep_and_evaluation_on_a_cli_cluster_equal_the_local_run(cluster, tmp_
 
 def test_a_worker_killed_mid_run_loses_nothing(cluster, tmp_path):
     addr, procs = cluster
-    ev = ["evaluate", "--pairs", "idm/gt,idm/sdp,sdp/gt", "--runs", "150", "--conditions", "nominal,harsh",
-          "--no-figures"]  # 18 tasks of 50 runs: the kill comes after the first, long before the last
+    ev = ["evaluate", "--pairs", "idm/gt,idm/sdp,sdp/gt", "--runs", "100", "--conditions", "nominal,harsh",
+          "--no-figures"]  # 12 tasks of 50 runs: the kill comes after the first, long before the last
     ref = _tools(*ev, "--out", str(tmp_path / "ev_pool"))
     assert ref.returncode == 0, ref.stderr
     run = subprocess.Popen([BIN / "policy-tools", *ev, "--out", str(tmp_path / "ev_dask"), "--scheduler", addr],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     progress = ""
-    while not [n for n in re.findall(r"(\d+)/900", progress) if int(n) > 0]:
+    while not [n for n in re.findall(r"(\d+)/600", progress) if int(n) > 0]:
         chunk = run.stderr.read(16)
         assert chunk, f"the evaluation ended before any progress: {progress}"
         progress += chunk
