@@ -267,10 +267,10 @@ def test_a_second_run_on_the_same_domain_is_refused(tmp_path):
                               "--out", str(tmp_path / "a")], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                              text=True)
     deadline = time.monotonic() + 60
-    checked = tmp_path / "a" / "logs" / ".domain_checked"  # the first clock checked the domain; it publishes /clock
-    while not checked.exists() and time.monotonic() < deadline:
+    started = tmp_path / "a" / "logs" / ".clock_seen"  # the first run's nodes are up (a vehicle got the first /clock)
+    while not started.exists() and time.monotonic() < deadline:
         time.sleep(0.1)
-    time.sleep(1.0)  # the first run's clock and supervisor are discoverable: the second does not start with it
+    time.sleep(1.0)  # its clock and supervisor are discoverable, and its start-up no longer takes both cores
     second = subprocess.run(["bash", str(SCRIPT), "--seed", "3", "--no-rrd", "--out", str(tmp_path / "b")], env=env,
                             capture_output=True, text=True, timeout=120)
     assert second.returncode == 2

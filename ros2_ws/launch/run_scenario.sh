@@ -373,7 +373,7 @@ while [ -z "$status" ]; do
     if [ "$name" = sim_clock ]; then  # 20: a participant stopped answering; else the clock itself stopped
       sup=""; for j in "${!NAMES[@]}"; do [ "${NAMES[$j]}" = scenario_supervisor ] && sup=${PIDS[$j]}; done
       if [[ " 0 10 11 12 20 " == *" $rc "* ]]; then  # the run's end (or a fault the clock found): let the supervisor write
-        for _ in $(seq 1 100); do { [ -z "$sup" ] || ! kill -0 "$sup" 2>/dev/null; } && break; sleep 0.1; done
+        for _ in $(seq 1 30); do { [ -z "$sup" ] || ! kill -0 "$sup" 2>/dev/null; } && break; sleep 0.1; done
       fi
       if [ $rc = 20 ]; then  # the clock named who stopped answering; the supervisor reports it, unless it is the one
         if [ ! -f "$OUT/summary.json" ]; then
@@ -387,7 +387,8 @@ except (OSError, ValueError, KeyError):
         fi
         status=20; break
       fi
-      if [ -n "$sup" ] && kill -0 "$sup" 2>/dev/null; then  # the run is not over: nothing drives it any more
+      if [ -n "$sup" ] && kill -0 "$sup" 2>/dev/null && [ ! -f "$OUT/summary.json" ]; then  # the run is not over
+        # (the supervisor writes summary.json before it reports the end the clock stops on): nothing drives it any more
         fault_summary /sim_clock "/sim_clock stopped before the run ended ($(exit_text $rc)) $(last_error sim_clock)"
         status=20; break
       fi
