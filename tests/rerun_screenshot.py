@@ -1,5 +1,7 @@
 """Serve an .rrd with Rerun's web viewer on 127.0.0.1 and screenshot it in headless Chromium, driven over
-the DevTools protocol (the viewer renders in software and needs about 30 s before it shows the data)."""
+the DevTools protocol.  The viewer renders in software: it shows the data after about 10 s on an idle
+machine, 30 s or more under load, so the page is captured every 2 s until it shows both vehicles' colours
+and two captures in a row are the same (rendered and settled), within ``settle_s``."""
 from __future__ import annotations
 
 import base64
@@ -31,8 +33,26 @@ def _wait_http(url: str, timeout: float) -> bytes:
             time.sleep(0.3)
 
 
+def colour_pixels(png: bytes, rgb: tuple[int, int, int], tol: int = 40) -> int:
+    """How many pixels of a PNG are within ``tol`` of a colour in each channel."""
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), int)
+    return int((np.abs(img - np.asarray(rgb)).max(axis=-1) <= tol).sum())
+
+
+def shows_both_vehicles(png: bytes, min_pixels: int = 500) -> bool:
+    """The viewer has drawn the data: the LKV's and the LCV's colours (sim_bridge.recording.rerun_view) show."""
+    from sim_bridge.recording.rerun_view import COLORS
+
+    return all(colour_pixels(png, COLORS[role]) >= min_pixels for role in ("lkv", "lcv"))
+
+
 def screenshot(rrd: Path, chromium: str, web_port: int, grpc_port: int, devtools_port: int, work: Path,
-               settle_s: float = 35.0) -> Path:
+               settle_s: float = 90.0) -> Path:
     import websocket  # websocket-client
 
     rerun = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
@@ -62,11 +82,16 @@ def screenshot(rrd: Path, chromium: str, web_port: int, grpc_port: int, devtools
         source = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe="")
         call("Page.enable")
         call("Page.navigate", url=f"http://127.0.0.1:{web_port}/?url={source}")
-        time.sleep(settle_s)
-        data = call("Page.captureScreenshot", format="png")["data"]
+        end, last, png = time.monotonic() + settle_s, None, b""
+        while time.monotonic() < end:
+            time.sleep(2.0)
+            png = base64.b64decode(call("Page.captureScreenshot", format="png")["data"])
+            if png == last and shows_both_vehicles(png):
+                break
+            last = png
         ws.close()
         out = work / "rerun_web_viewer.png"
-        out.write_bytes(base64.b64decode(data))
+        out.write_bytes(png)
         return out
     finally:
         for p in (browser, viewer):  # each in its own session: stop the whole group (the rerun wrapper's child too)

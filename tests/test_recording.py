@@ -296,6 +296,9 @@ def test_web_viewer_in_headless_chromium(recorded, tmp_path):
     img = np.asarray(Image.open(png).convert("RGB"), float)
     assert img.shape[0] >= 600 and img.shape[1] >= 800
     assert img.std() > 10  # a rendered viewer, not a blank page
+    from rerun_screenshot import shows_both_vehicles
+
+    assert shows_both_vehicles(png.read_bytes()), "the viewer never drew the two vehicles' plots"
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
