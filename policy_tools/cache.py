@@ -9,8 +9,11 @@ Deleting the folder is always safe: everything in it is made again when needed.
 """
 from __future__ import annotations
 
+import fcntl
 import os
 import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -67,3 +70,35 @@ def configure_numba() -> None:
     os.environ["NUMBA_CACHE_DIR"] = str(folder)
     if "numba" in sys.modules:  # imported before us: numba read its configuration already
         sys.modules["numba"].config.reload_config()
+
+
+@contextmanager
+def compile_lock() -> Iterator[None]:
+    """Held while a process compiles (or loads) the solver's kernels: two processes starting on an empty cache
+    (a test beside `policy-tools prepare`, two solves at once) compile them once, the second loads the first's.
+    An advisory lock on a file in numba's cache folder, released when its holder exits however it ends; no lock
+    where that folder cannot be written (each process then compiles on its own, as numba does)."""
+    folder = os.environ.get("NUMBA_CACHE_DIR")
+    try:
+        fd = os.open(Path(folder) / ".compile.lock", os.O_RDWR | os.O_CREAT, 0o644) if folder else -1
+    except OSError:
+        fd = -1
+    try:
+        if fd >= 0:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        if fd >= 0:
+            os.close(fd)  # closing releases the lock
+
+
+def compiled(kernel: Callable, args: tuple) -> None:
+    """Make sure a numba ``kernel`` (``cache=True``) is compiled for ``args``, under :func:`compile_lock`, before
+    its first call in this process."""
+    import numba as nb
+
+    sig = tuple(nb.typeof(a) for a in args)
+    if sig in getattr(kernel, "overloads", {}):
+        return
+    with compile_lock():
+        kernel.compile(sig)

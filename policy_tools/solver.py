@@ -30,6 +30,7 @@ from scipy.linalg.blas import daxpy, ddot, dnrm2, dscal
 from scipy.ndimage import maximum_filter
 from tqdm import tqdm
 
+from .cache import compiled
 from .checks import require_memory
 from .grid import linear_weights
 from .mdp import ConfigError, MDPConfig, SolveError, action_cost, next_state, state_cost
@@ -509,7 +510,9 @@ class Operator:
 
     def _product(self, J: np.ndarray, policy: np.ndarray, c_self: float, c_next: float, out: np.ndarray) -> None:
         """out = c_self J + c_next P_pi J, in place."""
-        _expect(J, *self._tables(), self.T.act_ax, self.T.act_ay, policy, c_self, c_next, out)
+        args = (J, *self._tables(), self.T.act_ax, self.T.act_ay, policy, c_self, c_next, out)
+        compiled(_expect, args)
+        _expect(*args)
 
     def local_max(self, d: np.ndarray) -> np.ndarray:
         """An upper bound, per state, of ``d`` over every next-state node any action and outcome can
@@ -545,10 +548,12 @@ class Operator:
         if rows is None or 2 * np.count_nonzero(rows) > rows.size:  # most rows: skip the extra product
             rows = np.ones(self.shape[:-1], np.bool_)
         else:
-            _expect(J, *self._tables(), self.T.act_ax, self.T.act_ay, policy, 0.0, self.cfg.gamma, q)
+            self._product(J, policy, 0.0, self.cfg.gamma, q)
             q += self.stage_cost(policy)
-        _improve(J, *self._tables(), self.T.g_state, self.T.g_act, self.cfg.gamma, policy,
-                 float(self.cfg.solver.get("tie_tol", 1e-9)), rows, q, pol, gap)
+        args = (J, *self._tables(), self.T.g_state, self.T.g_act, self.cfg.gamma, policy,
+                float(self.cfg.solver.get("tie_tol", 1e-9)), rows, q, pol, gap)
+        compiled(_improve, args)
+        _improve(*args)
         return pol, q, gap
 
     def evaluate(self, policy: np.ndarray, J0: np.ndarray | None, rtol: float, maxiter: int,

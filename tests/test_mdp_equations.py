@@ -1,6 +1,9 @@
 """The paper's equations pinned by hand-worked numbers (eq. 5, 7, 12, the Bellman backup of eq. 9)."""
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from conftest import small_config
@@ -269,3 +272,17 @@ def test_single_node_axes_match_the_reference(role, degenerate):
     r = policy_iteration(cfg, tpm, progress=False)
     assert r.report["converged"]
     assert np.allclose(r.value.ravel(), J_ref, rtol=1e-6)
+
+
+def test_one_process_at_a_time_compiles_the_kernels(tmp_path, monkeypatch):
+    """compile_lock: while one process compiles (or loads) the solver's kernels, another cannot take the lock
+    (it waits, then loads what the first wrote); the lock is free again once released."""
+    from policy_tools.cache import compile_lock
+
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    probe = ("import fcntl, os, sys; fd = os.open(sys.argv[1], os.O_RDWR)\n"
+             "try:\n    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)\nexcept BlockingIOError:\n    sys.exit(3)")
+    with compile_lock():
+        held = subprocess.run([sys.executable, "-c", probe, str(tmp_path / ".compile.lock")])
+    free = subprocess.run([sys.executable, "-c", probe, str(tmp_path / ".compile.lock")])
+    assert (held.returncode, free.returncode) == (3, 0)
