@@ -28,7 +28,7 @@ SCHEDULER_HELP = ("where the jobs run: the local process pool (default), 'local'
                   "tcp://HOST:PORT (a running Dask scheduler); the results are the same")
 RETRIES = 3
 CONNECT_TIMEOUT_S = 10
-WAIT_REPORT_S = 10  # a Dask job waiting this long for a result says why, if no worker is connected
+WAIT_REPORT_S = 5  # a Dask job waiting this long for a result says why, if no worker is connected
 
 
 def _comm_errors() -> tuple[type[BaseException], ...]:

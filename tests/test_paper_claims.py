@@ -49,11 +49,14 @@ def test_figs_10_11_speed_rises_with_the_character_weight(role):
 
 @pytest.mark.slow
 def test_table3_ordering(tmp_path):
-    """The full Table II/III evaluation: 4 pairs x 2 conditions x 1000 runs."""
-    out = tmp_path / "eval"
-    assert policy_tools_main(["evaluate", "--runs", "1000", "--out", str(out)]) == 0
-    rows = {(r["lkv"], r["lcv"], r["condition"]): r for r in csv.DictReader(open(out / "results.csv"))}
-    assert len(rows) == 8
+    """Table II/III: the four pairs in nominal conditions and SDP/SDP in harsh ones, 1000 runs each (the other
+    pairs' harsh rows, which no claim here is about, are left to `make bench` and the README's table)."""
+    out, harsh = tmp_path / "eval", tmp_path / "harsh"
+    assert policy_tools_main(["evaluate", "--runs", "1000", "--conditions", "nominal", "--out", str(out)]) == 0
+    assert policy_tools_main(["evaluate", "--pairs", "sdp/sdp", "--conditions", "harsh", "--runs", "1000", "--no-figures",
+                              "--out", str(harsh)]) == 0
+    rows = {(r["lkv"], r["lcv"], r["condition"]): r for f in (out, harsh) for r in csv.DictReader(open(f / "results.csv"))}
+    assert len(rows) == 5
     rate = {k: float(r["collision_rate"]) for k, r in rows.items()}
     assert int(rows["sdp", "sdp", "nominal"]["collisions"]) == 0
     nominal = {k[:2]: v for k, v in rate.items() if k[2] == "nominal"}
