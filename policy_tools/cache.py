@@ -94,11 +94,10 @@ def compile_lock() -> Iterator[None]:
 
 def compiled(kernel: Callable, args: tuple) -> None:
     """Make sure a numba ``kernel`` (``cache=True``) is compiled for ``args``, under :func:`compile_lock`, before
-    its first call in this process."""
+    its first call in this process (one dictionary look-up after that: it is called before every product)."""
+    if getattr(kernel, "overloads", None):
+        return  # compiled here already (another signature, should one come, compiles on its call, unlocked)
     import numba as nb
 
-    sig = tuple(nb.typeof(a) for a in args)
-    if sig in getattr(kernel, "overloads", {}):
-        return
     with compile_lock():
-        kernel.compile(sig)
+        kernel.compile(tuple(nb.typeof(a) for a in args))
