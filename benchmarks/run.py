@@ -243,7 +243,7 @@ def bench_calibration(lines: list[str]) -> None:
     import tempfile
 
     from sim_bridge.evaluation.calibration import calibrate
-    from sim_bridge.evaluation.cli import _human_data
+    from lane_change_cli.evaluation import _human_data
     from policy_tools.validation import fold_tpms
 
     a = argparse.Namespace(role="lcv", ngsim=[], commonroad=[], folds=5)

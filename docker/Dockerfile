@@ -20,6 +20,7 @@ FROM scratch AS source
 COPY pyproject.toml README.md /src/
 COPY policy_tools /src/policy_tools
 COPY sim_bridge /src/sim_bridge
+COPY lane_change_cli /src/lane_change_cli
 COPY ros2_ws/src /src/ros2_ws/src
 COPY ros2_ws/launch /src/ros2_ws/launch
 COPY docker/entrypoint.sh /entrypoint.sh
@@ -64,7 +65,7 @@ RUN apt-get update \
     && rm -rf /var/lib/apt/lists/*
 COPY --from=source /entrypoint.sh /entrypoint.sh
 WORKDIR /opt/lane_change_sim
-# the core (policy_tools, sim_bridge) into the system Python that ROS uses; rclpy comes from /opt/ros.
+# the core (policy_tools, sim_bridge, lane_change_cli) into the system Python that ROS uses; rclpy comes from /opt/ros.
 # Its dependencies first, a layer that a change of the code keeps.
 COPY --from=source /src/pyproject.toml ./
 RUN --mount=type=secret,id=pip_ca \

@@ -7,8 +7,7 @@ from __future__ import annotations
 from typing import Any
 
 from .cache import configure_numba
-
-__version__ = "0.1.0"
+from .version import __version__
 __all__ = ["Policy", "load_policy", "__version__"]
 
 configure_numba()  # before any compiled kernel is defined: one cache of them, however this process started

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
-from . import __version__
+from .version import __version__
 from .cache import policies_dir, writable
 from .data.interactions import ExtractSettings, tpm_samples
 from .data.tracks import DataError
@@ -73,7 +73,7 @@ def build_tpm_from(role: str, ngsim: list[str], commonroad: list[str], step_s: f
     ``smoothing=None`` chooses it by grouped ``cv_folds``-fold cross-validation (recorded in the file)."""
     from .validation import TpmAxes, cross_validate
 
-    col = _collection(tuple(ngsim), tuple(commonroad), settings, root, tuple(bags), frozenset(exclude or ()))
+    col = collection(tuple(ngsim), tuple(commonroad), settings, root, tuple(bags), frozenset(exclude or ()))
     per = [tpm_samples([it], role, step_s) for it in col.interactions]
     samples = Samples.concat(per)
     if len(samples) == 0:
@@ -99,7 +99,7 @@ def build_tpm_from(role: str, ngsim: list[str], commonroad: list[str], step_s: f
 
 
 @lru_cache(maxsize=4)
-def _collection(ngsim: tuple[str, ...], commonroad: tuple[str, ...], settings: ExtractSettings, root: Path | None,
+def collection(ngsim: tuple[str, ...], commonroad: tuple[str, ...], settings: ExtractSettings, root: Path | None,
                 bags: tuple[str, ...], exclude: frozenset[str]) -> Collection:
     """The sources' unique interactions (kept for the next role or the human reference in this process)."""
     from .sources import collect
@@ -130,23 +130,6 @@ def derive_default_tpm(role: str, data: Path | None = None) -> TPM:
     return build_tpm_from(role, ngsim, commonroad, root=data, exclude=EXCLUDED, smoothing=None)
 
 
-def derive_human_reference(data: Path | None = None) -> dict[str, Any]:
-    """The NGSIM humans' merges (gap at the lane-line crossing, smallest time headway after it) over every
-    unique interaction of the shipped TPMs' sources: the reference of the evaluation's human-likeness."""
-    from sim_bridge.evaluation.replay import cases_from
-
-    data = data or data_dir()
-    ngsim, commonroad = default_sources(data)
-    col = _collection(tuple(ngsim), tuple(commonroad), ExtractSettings(), data, (), frozenset(EXCLUDED))
-    cases = cases_from(col.interactions, col.groups, data)
-    return {"built_by": f"policy_tools {__version__}",
-            "definition": "gap: bumper gap along the target lane (front vehicle's rear to the follower's front) at the "
-                          "LCV's first sample in the target lane; thw: the smallest gap / follower speed from then to "
-                          "the end of the recorded window (at most 4 s)",
-            "sources": [{"file": r["file"], "sha256": r["sha256"]} for r in col.records],
-            "interactions": [{"interaction": c.key, **c.human()} for c in cases]}
-
-
 def load_human_reference() -> dict[str, np.ndarray]:
     ref = json.loads(HUMAN_REFERENCE.read_text())
     return {k: np.array([r[k] for r in ref["interactions"]], float) for k in ("gap", "thw")}
@@ -157,19 +140,20 @@ def load_human_reference() -> dict[str, np.ndarray]:
 REDERIVE_RTOL = 1e-9
 
 
-def _same(a: Any, b: Any) -> bool:
+def same_numbers(a: Any, b: Any) -> bool:
     """JSON-like values equal, floats within ``REDERIVE_RTOL``."""
     if isinstance(a, float) or isinstance(b, float):
         return isinstance(a, (int, float)) and isinstance(b, (int, float)) and math.isclose(a, b, rel_tol=REDERIVE_RTOL)
     if isinstance(a, dict) and isinstance(b, dict):
-        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+        return a.keys() == b.keys() and all(same_numbers(a[k], b[k]) for k in a)
     if isinstance(a, list) and isinstance(b, list):
-        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+        return len(a) == len(b) and all(same_numbers(x, y) for x, y in zip(a, b))
     return a == b
 
 
 def check_defaults(data: Path | None = None) -> list[str]:
-    """Re-derive the shipped TPMs; returns a list of differences (empty when they match)."""
+    """Re-derive the shipped TPMs; returns a list of differences (empty when they match).  The human reference is
+    checked by :func:`sim_bridge.evaluation.human_reference.check_human_reference`."""
     problems = []
     for role in ("lkv", "lcv"):
         fresh = derive_default_tpm(role, data)
@@ -185,8 +169,6 @@ def check_defaults(data: Path | None = None) -> list[str]:
         ss = {s["file"]: s["sha256"] for s in shipped.provenance.get("sources", [])}
         if fs != ss:
             problems.append(f"{tpm_path(role).name}: source files or their sha256 differ from the data folder")
-    if not _same(json.loads(HUMAN_REFERENCE.read_text())["interactions"], derive_human_reference(data)["interactions"]):
-        problems.append(f"{HUMAN_REFERENCE.name}: differs from the re-derived human reference")
     return problems
 
 
@@ -227,29 +209,6 @@ def default_policy(role: str, character: str = "", progress: bool = True, on_ite
     return out
 
 
-def unsolved_policy(role: str, spec: str) -> Path | None:
-    """The cache file that :func:`resolve_policy` would first have to solve for ``spec``, or None when the
-    policy is ready (a file, a zoo selector or a default character already solved)."""
-    from .zoo import is_selector
-
-    if spec.endswith(".npz") or is_selector(spec):
-        return None
-    out = default_policy_file(role, spec)
-    return None if out.is_file() else out
-
-
-def resolve_policy(role: str, spec: str, progress: bool = False, on_iteration: OnIteration | None = None) -> Path:
-    """A policy file from a driver's policy option: a ``.npz`` file, a zoo selector ``ZOO@key=value`` or
-    a default character ('' neutral, 'aggressive', 'conservative', 'calibrated'; solved and cached on first use)."""
-    from .zoo import is_selector, select
-
-    if spec.endswith(".npz"):
-        return Path(spec)
-    if is_selector(spec):
-        return select(spec, role)
-    return default_policy(role, spec, progress, on_iteration)
-
-
 def tpm_digest(tpm: TPM) -> str:
     """A content hash of a TPM: its axes, smoothing and arrays (not its provenance)."""
     h = hashlib.sha256()
@@ -258,11 +217,3 @@ def tpm_digest(tpm: TPM) -> str:
     for arr in (tpm.counts, tpm.probs, tpm.n_nb):
         h.update(np.ascontiguousarray(arr, np.float64).tobytes())
     return h.hexdigest()
-
-
-def cached_policy(cfg: MDPConfig, tpm: TPM, progress: bool = False) -> Path:
-    """The policy of ``cfg`` against ``tpm``, solved once and kept in the cache under a name made of the
-    hash of both (so a finished solve is never repeated)."""
-    from .zoo import Job, solve_many
-
-    return solve_many([Job(cfg, tpm)], policies_dir(), workers=1, progress=progress)[0]

@@ -9,12 +9,12 @@ import yaml
 from conftest import small_config
 from test_readers import raw_fields, scenario_rows
 
-from policy_tools.cli import parser
+from lane_change_cli.main import parser
 from policy_tools.policy import load_policy
 
 
 def run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "policy_tools.cli", *args], capture_output=True, text=True, timeout=600)
+    return subprocess.run([sys.executable, "-m", "lane_change_cli.main", *args], capture_output=True, text=True, timeout=600)
 
 
 def test_every_option_has_help():

@@ -110,7 +110,7 @@ def test_replay_lcv_models_drive_both_axes():
 
 
 def test_replay_on_real_interactions(data_dir, tmp_path):
-    from policy_tools.cli import main
+    from lane_change_cli.main import main
 
     out = tmp_path / "rep"
     assert main(["replay", "--role", "lkv", "--driver", "constant,idm", "--folds", "3", "--out", str(out)]) == 0
@@ -132,7 +132,7 @@ def test_evaluate_reports_human_likeness(tmp_path):
     from policy_tools.defaults import load_human_reference
     from sim_bridge.core.scenario import ScenarioConfig
     from sim_bridge.evaluation.batch import aggregate, run_one
-    from sim_bridge.evaluation.cli import human_ks
+    from lane_change_cli.evaluation import human_ks
 
     runs = [run_one("idm", "gt", s, ScenarioConfig()) for s in range(12)]
     gaps = np.array([r["metrics"]["gap_at_crossing"] for r in runs if r["metrics"]["gap_at_crossing"] is not None])
@@ -151,7 +151,7 @@ def test_calibration_selects_on_training_folds_and_scores_held_out(tmp_path, mon
     policies, recomputed here independently; each fold's choice minimises its training error."""
     from conftest import small_config
 
-    from policy_tools.defaults import cached_policy
+    from policy_tools.policies import cached_policy
     from policy_tools.mdp import MDPConfig
     from policy_tools.tpm import build
     from sim_bridge.evaluation.calibration import Candidate, calibrate, candidate_config, replay_errors

@@ -10,6 +10,7 @@ from conftest import small_config
 
 from policy_tools import load_policy, npzfile
 from policy_tools.defaults import check_defaults, tpm_path
+from sim_bridge.evaluation.human_reference import check_human_reference
 from policy_tools.mdp import MDPConfig
 from policy_tools.npzfile import ModelFileError
 from policy_tools.policy import Policy
@@ -50,7 +51,7 @@ def test_shipped_tpms_are_distributions_with_provenance():
 
 
 def test_shipped_tpms_rederive_exactly(data_dir):
-    assert check_defaults(data_dir) == []
+    assert check_defaults(data_dir) + check_human_reference(data_dir) == []
 
 
 def test_tpm_smoothing_borrows_strength():

@@ -10,7 +10,7 @@ import json
 import numpy as np
 import pytest
 
-from policy_tools.cli import main as policy_tools_main
+from lane_change_cli.main import main as policy_tools_main
 from sim_bridge.core.scenario import ScenarioConfig
 from sim_bridge.evaluation.batch import run_one
 

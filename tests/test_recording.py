@@ -264,7 +264,7 @@ def test_live_rerun_bridge_logs_the_run(tmp_path):
 
 
 def test_bag_is_driving_data_for_build_tpm(recorded, tmp_path):
-    from policy_tools.cli import main
+    from lane_change_cli.main import main
     from policy_tools.tpm import TPM
 
     out = tmp_path / "lkv_from_bag.npz"

@@ -136,7 +136,7 @@ def test_keyboard_in_a_terminal_drives_a_lane_change(tmp_path):
     recorded = sorted({m.log_time for m in read_bag(out, {"/lcv/odom"})})
     assert sorted(set(listener.stamps["lcv"])) == recorded
     # ... and is driving data: the person's lane change, with the SDP LKV behind, is one interaction
-    from policy_tools.cli import main
+    from lane_change_cli.main import main
     from policy_tools.tpm import TPM
 
     assert main(["build-tpm", "--role", "lcv", "--bag", str(out), "--out", str(tmp_path / "tpm.npz")]) == 0

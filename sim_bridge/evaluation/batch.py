@@ -15,7 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from policy_tools.checks import require_memory
-from policy_tools.defaults import resolve_policy
+from policy_tools.policies import resolve_policy
 from policy_tools.execution import executor
 
 from ..core import metrics

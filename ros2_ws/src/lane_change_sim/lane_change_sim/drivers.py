@@ -122,7 +122,7 @@ class SdpDriverNode(DriverNode):
 
     def make_driver(self):
         from policy_tools import load_policy
-        from policy_tools.defaults import unsolved_policy
+        from policy_tools.policies import unsolved_policy
         from policy_tools.npzfile import ModelFileError, sha256_of
         from policy_tools.zoo import ZooError
 
@@ -144,7 +144,7 @@ class SdpDriverNode(DriverNode):
         return SdpDriver(policy, self.role)
 
     def _resolve(self, spec: str, on_iteration=None) -> Path:
-        from policy_tools.defaults import resolve_policy
+        from policy_tools.policies import resolve_policy
 
         return resolve_policy(self.role, spec, on_iteration=on_iteration)
 

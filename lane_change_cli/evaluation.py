@@ -1,4 +1,5 @@
-"""``policy-tools evaluate``: the paper's Table II test pairs over seeded Monte Carlo runs."""
+"""``policy-tools evaluate``, ``replay`` and ``calibrate``: the decision-makers in batch, on the paper's Table I
+starts and against real drivers."""
 from __future__ import annotations
 
 import argparse
@@ -13,10 +14,11 @@ from policy_tools.checks import check_out_folder
 from policy_tools.defaults import load_human_reference
 from policy_tools.execution import SCHEDULER_HELP
 from policy_tools.values import COUNT, SEED, Range, option, option_list, unique
+from sim_bridge.core.scenario import CONDITIONS, ScenarioConfig, check_steps
+from sim_bridge.evaluation import report
+from sim_bridge.evaluation.batch import LCV_CHOICES, LKV_CHOICES, aggregate, check_runs, run_batch, run_one
 
-from ..core.scenario import CONDITIONS, ScenarioConfig, check_steps
-from . import report
-from .batch import LCV_CHOICES, LKV_CHOICES, aggregate, check_runs, run_batch, run_one
+from .common import sources_of
 
 DEFAULT_PAIRS = "idm/gt,idm/sdp,sdp/gt,sdp/sdp"
 WORKERS = Range(1, 1024, integer=True)
@@ -176,7 +178,8 @@ def _figures(a, results, rows, cfg: ScenarioConfig, out: Path) -> None:
 
 def _sweeps(a, cfg: ScenarioConfig, out: Path) -> None:
     """Figs. 10-11: the swept vehicle's mean velocity profile over 50 seeds for each character weight."""
-    from policy_tools.defaults import cached_policy, config_path, tpm_path
+    from policy_tools.defaults import config_path, tpm_path
+    from policy_tools.policies import cached_policy
     from policy_tools.mdp import MDPConfig
     from policy_tools.tpm import TPM
 
@@ -224,16 +227,15 @@ def add_replay_arguments(p: argparse.ArgumentParser) -> None:
 
 def _human_data(a: argparse.Namespace):
     """The unique real interactions as replay cases, their TPM samples, folds and the shipped TPM."""
-    from policy_tools.cli import _sources
     from policy_tools.data.interactions import ExtractSettings, tpm_samples
     from policy_tools.defaults import STEP_S, tpm_path
     from policy_tools.sources import collect
     from policy_tools.tpm import TPM
     from policy_tools.validation import assign_folds
 
-    from .replay import cases_from
+    from sim_bridge.evaluation.replay import cases_from
 
-    ngsim, commonroad, exclude, root = _sources(a)
+    ngsim, commonroad, exclude, root = sources_of(a)
     col = collect(ngsim, commonroad, ExtractSettings(), root, (), frozenset(exclude))
     cases = cases_from(col.interactions, col.groups, root)
     per = [tpm_samples([it], a.role, STEP_S) for it in col.interactions]
@@ -258,7 +260,7 @@ def _sdp_policies(role: str, arg: str, per, fold, shipped, progress: bool = True
 
 
 def run_replay(a: argparse.Namespace) -> int:
-    from . import replay as rp
+    from sim_bridge.evaluation import replay as rp
 
     names = unique([m.strip() for m in (a.driver or DEFAULT_MODELS[a.role]).split(",") if m.strip()], "--driver")
     for name in names:  # every model known before any data is read
@@ -308,8 +310,8 @@ def run_calibrate(a: argparse.Namespace) -> int:
     from policy_tools.defaults import config_path
     from policy_tools.validation import fold_tpms
 
-    from . import replay as rp
-    from .calibration import calibrate
+    from sim_bridge.evaluation import replay as rp
+    from sim_bridge.evaluation.calibration import calibrate
 
     scales, comforts = a.safety_scale, a.comfort
     check_out_folder(a.out)

@@ -7,16 +7,19 @@ import logging
 import sys
 from pathlib import Path
 
-from . import __version__
-from .checks import check_out_file
-from .data.interactions import ExtractSettings
-from .data.tracks import DataError
-from .grid import Axis
-from .mdp import ConfigError, MDPConfig, SolveError
-from .execution import SCHEDULER_HELP, SchedulerError
-from .npzfile import ModelFileError
-from .tpm import DEFAULT_COND_AXES, DEFAULT_OUT_AX, DEFAULT_OUT_AY, TPM, Smoothing, check_size
-from .values import COUNT, Range, ValueCheckError, number, option, option_list, unique
+from policy_tools.version import __version__
+from policy_tools.checks import check_out_file
+from policy_tools.data.interactions import ExtractSettings
+from policy_tools.data.tracks import DataError
+from policy_tools.grid import Axis
+from policy_tools.mdp import ConfigError, MDPConfig, SolveError
+from policy_tools.execution import SCHEDULER_HELP, SchedulerError
+from policy_tools.npzfile import ModelFileError
+from policy_tools.tpm import DEFAULT_COND_AXES, DEFAULT_OUT_AX, DEFAULT_OUT_AY, TPM, Smoothing, check_size
+from policy_tools.values import COUNT, Range, ValueCheckError, number, option, option_list, unique
+
+from . import evaluation as ev
+from .common import sources_of
 
 #: the ranges of the options (documented in each --help)
 FOLDS = Range(2, 1000, integer=True)
@@ -43,7 +46,7 @@ def _tpm_axes(a: argparse.Namespace) -> tuple[tuple[Axis, Axis, Axis], Axis, Axi
 
 
 def _cmd_build_tpm(a: argparse.Namespace) -> int:
-    from .defaults import build_tpm_from
+    from policy_tools.defaults import build_tpm_from
 
     if not (a.ngsim or a.commonroad or a.bag):
         raise SystemExit("build-tpm: give at least one source (--ngsim FILE, --commonroad FILE_OR_DIR or --bag DIR)")
@@ -65,33 +68,18 @@ def _cmd_build_tpm(a: argparse.Namespace) -> int:
     return 0
 
 
-def _sources(a: argparse.Namespace) -> tuple[list[str], list[str], dict[str, str], Path | None]:
-    """(NGSIM files, CommonRoad files or folders, excluded names, root) from the options, or the shipped
-    TPMs' sources when none is given."""
-    from . import defaults as d
-
-    if a.ngsim or a.commonroad:
-        return a.ngsim, a.commonroad, {}, None
-    data = d.data_dir()
-    if not data.is_dir():
-        raise FileNotFoundError(f"{data}: the NGSIM data folder is missing (give sources or set LANE_CHANGE_DATA)")
-    ngsim, commonroad = d.default_sources(data)
-    return ngsim, commonroad, d.EXCLUDED, data
-
-
 def _cmd_validate_tpm(a: argparse.Namespace) -> int:
-    import json
 
-    from .data.interactions import tpm_samples
-    from .defaults import no_samples_message
-    from .sources import collect
-    from .validation import TpmAxes, cross_validate, plot_calibration
+    from policy_tools.data.interactions import tpm_samples
+    from policy_tools.defaults import no_samples_message
+    from policy_tools.sources import collect
+    from policy_tools.validation import TpmAxes, cross_validate, plot_calibration
 
     for name, path in (("--json", a.json), ("--plot", a.plot)):
         if path:
             check_out_file(path, name)
     cond, out_ax, out_ay = _tpm_axes(a)
-    ngsim, commonroad, exclude, root = _sources(a)
+    ngsim, commonroad, exclude, root = sources_of(a)
     col = collect(ngsim, commonroad, ExtractSettings(), root, (), frozenset(exclude))
     per = [tpm_samples([it], a.role, a.step) for it in col.interactions]
     if not any(len(s) for s in per):
@@ -115,8 +103,8 @@ def _cmd_validate_tpm(a: argparse.Namespace) -> int:
 
 
 def _cmd_solve(a: argparse.Namespace) -> int:
-    from .defaults import solve_to_policy
-    from .solver import check_compatible, check_memory
+    from policy_tools.defaults import solve_to_policy
+    from policy_tools.solver import check_compatible, check_memory
 
     check_out_file(a.out)
     cfg = MDPConfig.load(a.config)
@@ -140,8 +128,8 @@ def _cmd_solve(a: argparse.Namespace) -> int:
 
 
 def _cmd_inspect(a: argparse.Namespace) -> int:
-    from . import inspect as ins
-    from .policy import Policy
+    from policy_tools import inspect as ins
+    from policy_tools.policy import Policy
 
     if a.plot:
         check_out_file(a.plot, "--plot")
@@ -170,7 +158,8 @@ def _cmd_inspect(a: argparse.Namespace) -> int:
 
 
 def _cmd_defaults(a: argparse.Namespace) -> int:
-    from . import defaults as d
+    from policy_tools import defaults as d
+    from sim_bridge.evaluation.human_reference import check_human_reference, write_human_reference
 
     data = Path(a.data) if a.data else d.data_dir()
     if a.write:
@@ -178,10 +167,9 @@ def _cmd_defaults(a: argparse.Namespace) -> int:
             t = d.derive_default_tpm(role, data)
             t.save(d.tpm_path(role))
             print(f"wrote {d.tpm_path(role)} ({t.provenance['interactions']} interactions, {t.provenance['samples']} samples)")
-        d.HUMAN_REFERENCE.write_text(json.dumps(d.derive_human_reference(data), indent=1) + "\n")
-        print(f"wrote {d.HUMAN_REFERENCE}")
+        print(f"wrote {write_human_reference(data)}")
         return 0
-    problems = d.check_defaults(data)
+    problems = d.check_defaults(data) + check_human_reference(data)
     for p in problems:
         print(p)
     print("shipped TPMs match the data" if not problems else "shipped TPMs DIFFER from the data")
@@ -203,9 +191,9 @@ def _prepare_items(items: list[str]) -> list[tuple[str, str]]:
 
 
 def _cmd_prepare(a: argparse.Namespace) -> int:
-    from .cache import writable
-    from .defaults import resolve_policy, unsolved_policy
-    from .policy import load_policy
+    from policy_tools.cache import writable
+    from policy_tools.policies import resolve_policy, unsolved_policy
+    from policy_tools.policy import load_policy
 
     for role, spec in _prepare_items(a.items):
         what = f"the {role.upper()} policy" + (f" {spec!r}" if spec else " (default)")
@@ -225,14 +213,14 @@ def _cmd_prepare(a: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(a: argparse.Namespace) -> int:
-    from sim_bridge.evaluation.cli import run_evaluate
+    from .evaluation import run_evaluate
 
     return run_evaluate(a)
 
 
 def _weights(text: str) -> dict[str, float]:
     """--weights name=value,...: every name a weight of the MDPs, each once, every value finite."""
-    from .mdp import LCV_WEIGHTS, LKV_WEIGHTS
+    from policy_tools.mdp import LCV_WEIGHTS, LKV_WEIGHTS
 
     items = [t.strip() for t in text.split(",") if t.strip()]
     names = [t.partition("=")[0].strip() for t in items]
@@ -253,9 +241,9 @@ def _weights(text: str) -> dict[str, float]:
 
 
 def _cmd_sweep(a: argparse.Namespace) -> int:
-    from .checks import check_out_folder
-    from .execution import check_scheduler
-    from .zoo import is_zoo_folder, sweep
+    from policy_tools.checks import check_out_folder
+    from policy_tools.execution import check_scheduler
+    from policy_tools.zoo import is_zoo_folder, sweep
 
     check_scheduler(a.scheduler)
     check_out_folder(a.out, resumable=is_zoo_folder)
@@ -271,13 +259,13 @@ def _cmd_sweep(a: argparse.Namespace) -> int:
 
 
 def _cmd_replay(a: argparse.Namespace) -> int:
-    from sim_bridge.evaluation.cli import run_replay
+    from .evaluation import run_replay
 
     return run_replay(a)
 
 
 def _cmd_calibrate(a: argparse.Namespace) -> int:
-    from sim_bridge.evaluation.cli import run_calibrate
+    from .evaluation import run_calibrate
 
     return run_calibrate(a)
 
@@ -410,17 +398,12 @@ def parser() -> argparse.ArgumentParser:
     w.add_argument("--quiet", action="store_true", help="no progress bar")
     w.set_defaults(func=_cmd_sweep)
 
-    try:
-        from sim_bridge.evaluation import cli as ev
-    except ImportError:  # the simulation core is not installed
-        ev = None
     e = sub.add_parser("evaluate", help="Monte Carlo evaluation of decision-maker pairs (the paper's Table III)")
     r = sub.add_parser("replay", help="replay real interactions with a model driving one vehicle, against the human")
     c = sub.add_parser("calibrate", help="choose the SDP safety and comfort weights on real drivers (held-out folds)")
-    if ev:
-        ev.add_arguments(e)
-        ev.add_replay_arguments(r)
-        ev.add_calibrate_arguments(c)
+    ev.add_arguments(e)
+    ev.add_replay_arguments(r)
+    ev.add_calibrate_arguments(c)
     e.set_defaults(func=_cmd_evaluate)
     r.set_defaults(func=_cmd_replay)
     c.set_defaults(func=_cmd_calibrate)

@@ -1,0 +1,107 @@
+"""The architecture as the imports show it: every package imports only from the packages below it, and no
+two modules import each other (directly or round a longer circle), read from the source with ``ast``
+(imports inside functions count: a lazy import is still a dependency)."""
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+#: bottom to top: the data-to-policy tools, the simulation core and its adapters, the command line, the ROS nodes
+LAYERS = {"policy_tools": ROOT / "policy_tools", "sim_bridge": ROOT / "sim_bridge",
+          "lane_change_cli": ROOT / "lane_change_cli",
+          "lane_change_sim": ROOT / "ros2_ws" / "src" / "lane_change_sim" / "lane_change_sim"}
+RANK = {name: i for i, name in enumerate(LAYERS)}
+
+
+def module_name(pkg: str, path: Path) -> str:
+    rel = path.relative_to(LAYERS[pkg]).with_suffix("")
+    parts = [pkg, *rel.parts]
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def imports_of(pkg: str, path: Path, known: set[str]) -> set[str]:
+    """The project modules ``path`` imports (``from .x import y`` resolved; ``y`` when it is a module)."""
+    me = module_name(pkg, path)
+    base = me.split(".") if path.name == "__init__.py" else me.split(".")[:-1]
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                root = ".".join(base[: len(base) - node.level + 1])
+                mod = f"{root}.{node.module}" if node.module else root
+            else:
+                mod = node.module or ""
+            names = [f"{mod}.{a.name}" for a in node.names]  # a module imported by name, else the module it is in
+        else:
+            continue
+        for n in names:
+            while n and n not in known:
+                n = n.rpartition(".")[0]
+            if n and n != me:
+                out.add(n)
+    return out
+
+
+def graph() -> dict[str, set[str]]:
+    files = {module_name(pkg, f): (pkg, f) for pkg, d in LAYERS.items() for f in sorted(d.rglob("*.py"))}
+    known = set(files)
+    return {m: imports_of(pkg, f, known) for m, (pkg, f) in files.items()}
+
+
+def upward_imports(g: dict[str, set[str]]) -> list[str]:
+    rank = lambda m: RANK[m.split(".")[0]]  # noqa: E731
+    return sorted(f"{m} imports {d}" for m, deps in g.items() for d in deps if rank(d) > rank(m))
+
+
+def circles(g: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected groups of more than one module (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    out = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(g[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(g):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_no_module_imports_from_a_package_above_it():
+    assert upward_imports(graph()) == []
+
+
+def test_no_two_modules_import_each_other():
+    assert circles(graph()) == []
+
+
+def test_the_checker_finds_an_upward_import_and_a_circle():
+    """The two checks can fail: a made-up graph with both faults is caught."""
+    g = {"policy_tools.a": {"sim_bridge.b"}, "sim_bridge.b": {"policy_tools.a"}, "policy_tools.c": set()}
+    assert upward_imports(g) == ["policy_tools.a imports sim_bridge.b"]
+    assert circles(g) == [["policy_tools.a", "sim_bridge.b"]]
+    assert len(graph()) > 40  # the real tree is read (every package found)
