@@ -15,7 +15,7 @@ Extraction, as in the paper's Sec. III-A, from any :class:`~policy_tools.data.tr
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Iterable
 
 import numpy as np
@@ -151,23 +151,69 @@ def _follower(scene: Scene, lc: LaneChange, s: ExtractSettings) -> str | None:
     return best
 
 
-def extract_interactions(scene: Scene, s: ExtractSettings = ExtractSettings()) -> tuple[list[Interaction], dict[str, int]]:
-    """Confirmed lane changes with their target-lane follower, as interaction records."""
-    counts = {"lane_changes": 0, "confirmed": 0, "with_follower": 0, "interactions": 0}
+@dataclass(frozen=True)
+class Verdict:
+    """What became of one lane-line crossing of a vehicle: kept as an interaction (``reason`` empty) or why not."""
+
+    vid: str
+    from_lane: int
+    to_lane: int
+    t_cross: float
+    lead_in_s: float  # s of the changer's track before the crossing
+    after_s: float  # s of it after the crossing
+    lkv_id: str = ""
+    reason: str = ""
+
+
+def _short_runs(scene: Scene, tr: VehicleTrack, changes: list[LaneChange], s: ExtractSettings) -> list[Verdict]:
+    """Label changes between adjacent lanes that no lane change accounts for: a lane held for less than
+    ``min_dwell_s`` on one side (the track starts or ends there, or the label flickers on the line)."""
     out = []
-    for lc in lane_changes(scene, s):
-        counts["lane_changes"] += 1
-        if not lc.confirmed:
+    lab = tr.lane
+    edges = [0, *(i for i in range(1, len(lab)) if lab[i] != lab[i - 1]), len(lab)]
+    for k in range(1, len(edges) - 1):
+        i = edges[k]
+        a, b = int(lab[i - 1]), int(lab[i])
+        if a < 0 or b < 0 or not scene.adjacent(a, b) or any(abs(c.t_cross - tr.t[i]) < s.min_dwell_s for c in changes):
             continue
-        counts["confirmed"] += 1
+        before = tr.t[i - 1] - tr.t[edges[k - 1]] + scene.dt
+        after = tr.t[edges[k + 1] - 1] - tr.t[i] + scene.dt
+        where = ("the track starts" if edges[k - 1] == 0 and before < s.min_dwell_s
+                 else "the track ends" if edges[k + 1] == len(lab) and after < s.min_dwell_s else "the label flickers")
+        out.append(Verdict(tr.vid, a, b, float(tr.t[i]), float(tr.t[i] - tr.t[0]), float(tr.t[-1] - tr.t[i]), "",
+                           f"lane held {before:.1f} s before and {after:.1f} s after the crossing (< {s.min_dwell_s:g} s: "
+                           f"{where})"))
+    return out
+
+
+def survey(scene: Scene, s: ExtractSettings = ExtractSettings()) -> tuple[list[Interaction], list[Verdict]]:
+    """Every lane-line crossing of the scene with its verdict, and the interactions kept (confirmed lane changes
+    with their target-lane follower over at least ``min_overlap_s``)."""
+    out: list[Interaction] = []
+    verdicts: list[Verdict] = []
+    changes = lane_changes(scene, s)
+    for tr in scene.tracks.values():
+        verdicts += _short_runs(scene, tr, [c for c in changes if c.vid == tr.vid], s)
+    for lc in changes:
+        lcv = scene.tracks[lc.vid]
+        v = Verdict(lc.vid, lc.from_lane, lc.to_lane, lc.t_cross, float(lc.t_cross - lcv.t[0]),
+                    float(lcv.t[-1] - lc.t_cross))
+        if not lc.confirmed:
+            verdicts.append(replace(v, reason=f"not confirmed: the lateral offset moved {abs(lc.shift_m):.1f} m within "
+                                              f"+-{s.confirm_window_s:g} s (< {s.confirm_shift_m:g} m)"))
+            continue
         fid = _follower(scene, lc, s)
         if fid is None:
+            verdicts.append(replace(v, reason=f"no vehicle behind in the target lane within {s.max_gap_m:g} m at the "
+                                              "crossing"))
             continue
-        counts["with_follower"] += 1
-        lcv, lkv = scene.tracks[lc.vid], scene.tracks[fid]
+        v = replace(v, lkv_id=fid)
+        lkv = scene.tracks[fid]
         t0 = max(lc.t_cross - s.before_s, lcv.t[0], lkv.t[0])
         t1 = min(lc.t_cross + s.after_s, lcv.t[-1], lkv.t[-1])
         if t1 - t0 < s.min_overlap_s - 1e-9:
+            verdicts.append(replace(v, reason=f"both vehicles recorded together for {max(t1 - t0, 0.0):.1f} s around the "
+                                              f"crossing (< {s.min_overlap_s:g} s)"))
             continue
         proj = scene.frame(lc.to_lane)
         kin = []
@@ -178,11 +224,27 @@ def extract_interactions(scene: Scene, s: ExtractSettings = ExtractSettings()) -
             sel = (tr.t >= t0 - 1e-6) & (tr.t <= t1 + 1e-6)
             kin.append(Kinematics(tr.t[sel], px[sel], py[sel], vx[sel], vy[sel], ax[sel], ay[sel]))
         if len(kin[0].t) != len(kin[1].t) or not np.allclose(kin[0].t, kin[1].t, atol=1e-6):
+            verdicts.append(replace(v, reason="the two tracks have missing samples in the window"))
             continue
         out.append(Interaction(scene.source, lc.vid, fid, lc.from_lane, lc.to_lane, lc.t_cross, kin[0], kin[1],
                                (lcv.length, lkv.length)))
-        counts["interactions"] += 1
-    return out, counts
+        verdicts.append(v)
+    return out, sorted(verdicts, key=lambda v: (v.t_cross, v.vid))
+
+
+def extract_interactions(scene: Scene, s: ExtractSettings = ExtractSettings()) -> tuple[list[Interaction], dict[str, int]]:
+    """Confirmed lane changes with their target-lane follower, as interaction records, and the counts of each
+    stage (lane changes, confirmed, with a follower, kept) for a file's provenance."""
+    found, verdicts = survey(scene, s)
+    return found, stage_counts(found, verdicts)
+
+
+def stage_counts(found: list[Interaction], verdicts: list[Verdict]) -> dict[str, int]:
+    """Lane changes (a lane held on both sides), confirmed ones, those with a follower, and the interactions kept."""
+    lcs = [v for v in verdicts if not v.reason.startswith("lane held")]
+    confirmed = [v for v in lcs if not v.reason.startswith("not confirmed")]
+    return {"lane_changes": len(lcs), "confirmed": len(confirmed),
+            "with_follower": sum(1 for v in confirmed if v.lkv_id), "interactions": len(found)}
 
 
 def tpm_samples(interactions: Iterable[Interaction], role: str, step_s: float) -> Samples:
