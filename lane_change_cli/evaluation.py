@@ -18,9 +18,12 @@ from sim_bridge.core.scenario import CONDITIONS, ScenarioConfig, check_steps
 from sim_bridge.evaluation import report
 from sim_bridge.evaluation.batch import LCV_CHOICES, LKV_CHOICES, aggregate, check_runs, run_batch, run_one
 
+from . import scenes as scene_options
 from .common import sources_of
 
 DEFAULT_PAIRS = "idm/gt,idm/sdp,sdp/gt,sdp/sdp"
+LKV_NAMES = (*LKV_CHOICES, "constant")  # constant: on real scenes only
+LCV_NAMES = (*LCV_CHOICES, "constant")
 WORKERS = Range(1, 1024, integer=True)
 
 
@@ -28,7 +31,7 @@ def _split_pair(item: str) -> tuple[str, str] | None:
     """LKV/LCV, where either may be a path (sdp:/p/x.npz, sdp:zoo/dir@alpha_agg=0): the split is at the
     first '/' whose right side starts with an LCV decision-maker."""
     for i, ch in enumerate(item):
-        if ch == "/" and item[i + 1:].split(":")[0] in LCV_CHOICES and item[:i].split(":")[0] in LKV_CHOICES:
+        if ch == "/" and item[i + 1:].split(":")[0] in LCV_NAMES and item[:i].split(":")[0] in LKV_NAMES:
             return item[:i], item[i + 1:]
     return None
 
@@ -42,9 +45,9 @@ def parse_pairs(text: str) -> list[tuple[str, str]]:
             raise argparse.ArgumentTypeError(f"pair {item!r} is not LKV/LCV with LKV in {LKV_CHOICES} and LCV in "
                                              f"{LCV_CHOICES} (e.g. sdp/gt)")
         lkv, lcv = split
-        if lkv.split(":")[0] not in LKV_CHOICES:
+        if lkv.split(":")[0] not in LKV_NAMES:
             raise argparse.ArgumentTypeError(f"pair {item!r}: the LKV must be one of {LKV_CHOICES} (human is not a batch option)")
-        if lcv.split(":")[0] not in LCV_CHOICES:
+        if lcv.split(":")[0] not in LCV_NAMES:
             raise argparse.ArgumentTypeError(f"pair {item!r}: the LCV must be one of {LCV_CHOICES} (human is not a batch option)")
         if (lkv, lcv) in pairs:
             raise argparse.ArgumentTypeError(f"pair {item.strip()!r} is given twice (its runs would count twice)")
@@ -58,8 +61,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pairs", type=parse_pairs, default=None,
                    help=f"comma-separated LKV/LCV pairs; LKV in {LKV_CHOICES}, LCV in {LCV_CHOICES}; sdp may name a "
                         f"character or policy file (sdp:aggressive, sdp:/path/p.npz) (default {DEFAULT_PAIRS})")
-    p.add_argument("--runs", type=option(COUNT), default=1000, help="runs per pair and condition, >= 1 (default 1000)")
-    p.add_argument("--conditions", type=option_list(known=CONDITIONS), default=list(CONDITIONS),
+    p.add_argument("--runs", type=option(COUNT), default=None, help="runs per pair and condition, >= 1 (default 1000)")
+    p.add_argument("--conditions", type=option_list(known=CONDITIONS), default=None,
                    help="comma-separated, each once: nominal (perfect information) and/or harsh (near-collision "
                         "starts, noisy sensing)")
     p.add_argument("--seed", type=option(SEED), default=0,
@@ -83,16 +86,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "policy file), comma-separated, each once; with --lcv-characters every combination runs (SDP vs "
                         "SDP) and characters.csv / characters.png give the matrix (not with --pairs)")
     p.add_argument("--lcv-characters", default="", metavar="LIST", help="character study: SDP LCV characters (see above)")
+    scene_options.add_evaluate_arguments(p)
 
 
 def run_evaluate(a: argparse.Namespace) -> int:
     check_steps(a.dt, a.decision_dt, ("--dt", "--decision-dt"))
+    if a.scenes:
+        given = [o for o, v in (("--runs", a.runs), ("--conditions", a.conditions), ("--lkv-characters", a.lkv_characters),
+                                ("--lcv-characters", a.lcv_characters), ("--sweeps", a.sweeps)) if v]
+        if given:
+            raise ValueError(f"--scenes runs each pair once per real scene; {', '.join(given)} belong to the Table I "
+                             "evaluation (run it without --scenes)")
+        return scene_options.run_scene_evaluation(a, a.pairs or parse_pairs(scene_options.DEFAULT_SCENE_PAIRS))
+    given = [o for o, v in (("--ngsim", a.ngsim), ("--commonroad", a.commonroad), ("--keep-traces", a.keep_traces),
+                            ("--no-safe-distance", a.no_safe_distance), ("--background", a.background != "log")) if v]
+    if given:
+        raise ValueError(f"{', '.join(given)}: options of --scenes (real scenes); give --scenes, or leave them out")
+    a.runs = 1000 if a.runs is None else a.runs
+    a.conditions = list(CONDITIONS) if a.conditions is None else a.conditions
     cfg = ScenarioConfig(dt=a.dt, decision_dt=a.decision_dt, vehicle_model=a.vehicle_model, tracker=not a.no_tracker)
     study = _character_pairs(a)
     if study and a.pairs is not None:  # a study is its own set of pairs: refused, rather than one dropped
         raise ValueError("--lkv-characters / --lcv-characters run every SDP/SDP combination of the characters; they do "
                          "not combine with --pairs (run the pairs in an evaluation of their own)")
     pairs = study[0] if study else (a.pairs or parse_pairs(DEFAULT_PAIRS))
+    scene_options.scene_pairs_ok(pairs)
     check_runs(len(pairs), len(a.conditions), a.runs, "--runs")
     out: Path = check_out_folder(a.out)
     t0 = time.perf_counter()

@@ -19,6 +19,7 @@ from policy_tools.tpm import DEFAULT_COND_AXES, DEFAULT_OUT_AX, DEFAULT_OUT_AY, 
 from policy_tools.values import COUNT, Range, ValueCheckError, number, option, option_list, unique
 
 from . import evaluation as ev
+from . import scenes as scene_options
 from .common import sources_of
 
 #: the ranges of the options (documented in each --help)
@@ -398,6 +399,9 @@ def parser() -> argparse.ArgumentParser:
     w.add_argument("--quiet", action="store_true", help="no progress bar")
     w.set_defaults(func=_cmd_sweep)
 
+    sc = sub.add_parser("scenes", help="list the real lane changes as scenes (with --why-dropped: every crossing and why)")
+    scene_options.add_scenes_arguments(sc)
+    sc.set_defaults(func=scene_options.cmd_scenes)
     e = sub.add_parser("evaluate", help="Monte Carlo evaluation of decision-maker pairs (the paper's Table III)")
     r = sub.add_parser("replay", help="replay real interactions with a model driving one vehicle, against the human")
     c = sub.add_parser("calibrate", help="choose the SDP safety and comfort weights on real drivers (held-out folds)")
