@@ -137,3 +137,25 @@ def scenes_of(col: Collection, root: Path | None = None, s: ExtractSettings = Ex
         name = str(src.relative_to(root)) if root and src.is_relative_to(root) else str(src)
         out.append(scene_of(it, g, read, name, s))
     return out
+
+
+def load_scene(key: str, root: Path | None = None, s: ExtractSettings = ExtractSettings()) -> TrafficScene:
+    """The scene of ``key`` as ``policy-tools scenes`` prints it (``FILE:LCV_ID@Ts``; FILE relative to ``root``, the
+    data folder, or a path), read from that one file (its group is then 0: one file is one group)."""
+    from .data.tracks import DataError
+    from .sources import collect
+
+    name, sep, rest = key.rpartition(":")
+    lcv_id, at, t_text = rest.rpartition("@")
+    if not sep or not at or not t_text.endswith("s"):
+        raise DataError(f"scene {key!r}: expected FILE:LCV_ID@Ts, as policy-tools scenes prints it")
+    path = Path(name) if Path(name).is_absolute() or root is None else Path(root) / name
+    if not path.is_file():
+        raise DataError(f"scene {key!r}: {path} is not a file")
+    xml = path.suffix.lower() == ".xml"
+    col = collect([] if xml else [str(path)], [str(path)] if xml else [], s, root, (), frozenset(), keep_tracks=True)
+    for scene in scenes_of(col, root, s):
+        if scene.lcv_id == lcv_id and f"{scene.t_cross:.1f}s" == t_text:
+            return scene
+    found = ", ".join(f"{sc.lcv_id}@{sc.t_cross:.1f}s" for sc in scenes_of(col, root, s)) or "none"
+    raise DataError(f"scene {key!r}: {path} holds no lane change of vehicle {lcv_id} at {t_text} (its scenes: {found})")

@@ -1,14 +1,8 @@
 """Closed loop on real scenes: both roles driven by models from where the people were, among the other
 recorded vehicles (:mod:`sim_bridge.core.traffic`), scored against those people.
 
-Each modelled vehicle is a point mass (eq. 5) stepped every ``dt`` with a decision every ``decision_dt``, as in
-the evaluation; its target speed is its recorded initial speed (as in ``replay``).  The LKV starts with no
-lateral speed, the LCV with its recorded one.  ``constant`` is the null model: no acceleration, and as the
-LCV the human's lateral path (after the recording, its last offset).  A run lasts the recorded window (the
-people's) and ``extend_s`` more (the recordings end as soon as 0.9 s after the people's crossing: a model
-that changes lanes later than its human needs the time; the others go on as :mod:`~sim_bridge.core.traffic`
-says); it ends early at a collision the modelled vehicles cause or have with each other.  A replayed vehicle
-that drives into a modelled one is counted (not at fault) and the run goes on: the log cannot answer.
+The run itself is :mod:`sim_bridge.core.scene_run`'s (shared with the ROS nodes).  ``constant`` is the null
+model: no acceleration, and as the LCV the human's lateral path (after the recording, its last offset).
 
 Scores per run, at the recording's sample times: the bumper gap at the LCV's crossing of the lane line
 (centre at half the lane width) and the smallest time headway from then on
@@ -29,103 +23,82 @@ import numpy as np
 
 from ..core import metrics
 from ..core.drivers import Command, Observation
-from ..core.traffic import Background, Body, at_fault, collision, safe_distance_bound
+from ..core.scene_run import (
+    ROLES,
+    Judge,
+    SceneConfig,
+    bodies,
+    bounded,
+    last_step,
+    run_times,
+    scene_dt,
+    start_states,
+    target_speeds,
+)
+from ..core.traffic import Background
 from ..core.vehicle import PointMass, VehicleState
 from .replay import ConstantVelocity
+
+FIELDS = ("x", "y", "vx", "vy", "ax", "ay", "yaw")
 
 COLUMNS = ("scene", "group", "lkv", "lcv", "end_reason", "collision", "at_fault", "collided_with", "lane_change",
            "gap", "thw", "lcv_ahead", "human_gap", "human_thw", "human_lcv_ahead", "speed_rmse_lkv", "speed_rmse_lcv")
 TRACE_COLUMNS = ("t", "vehicle", "x", "y", "vx", "vy", "length")
 
 
-@dataclass(frozen=True)
-class SceneConfig:
-    dt: float = 0.05
-    decision_dt: float = 0.1
-    background: str = "log"
-    safe_distance: bool = True
-    lane_tol: float = 0.5
-    settle_s: float = 1.0
-    extend_s: float = 4.0
-
-
 @dataclass
 class SceneRun:
-    """What happened in one closed-loop run of a scene, at the scene's sample times (up to the end)."""
+    """What happened in one closed-loop run of a scene: every step's states (``steps``: role -> field -> array), and
+    the same at the scene's sample times (``lkv``, ``lcv``, ``others``), up to the run's end."""
 
+    steps: dict[str, dict[str, np.ndarray]]
     lkv: dict[str, np.ndarray]
     lcv: dict[str, np.ndarray]
-    others: dict[str, dict[str, np.ndarray]]  # vid -> t, x, y, vx, vy
+    others: dict[str, dict[str, np.ndarray]]  # vid -> t, x, y, vx, vy, length
     end_reason: str  # collision (at fault, or between the modelled vehicles) | end
     collided_with: str
     at_fault: bool
     lane_change: bool
 
 
-def _recorded(tr) -> VehicleState:
-    return VehicleState(float(tr.x[0]), float(tr.y[0]), float(tr.vx[0]), float(tr.vy[0]))
-
-
 def run_scene(scene, lkv_driver, lcv_driver, cfg: SceneConfig = SceneConfig()) -> SceneRun:
     """Both drivers on ``scene`` (a :class:`policy_tools.scenes.TrafficScene`) in closed loop."""
-    scene_dt = float(np.median(np.diff(scene.t)))
     width = scene.lane_width
-    tr = {"lkv": scene.lkv, "lcv": scene.lcv}
-    cars = {"lkv": PointMass(VehicleState(float(scene.lkv.x[0]), float(scene.lkv.y[0]), float(scene.lkv.vx[0]), 0.0)),
-            "lcv": PointMass(_recorded(scene.lcv))}
+    cars = {r: PointMass(s) for r, s in start_states(scene).items()}
     drivers = {"lkv": lkv_driver, "lcv": lcv_driver}
-    v0 = {r: float(tr[r].vx[0]) for r in tr}
-    bg = Background(scene.others, scene_dt, cfg.dt, cfg.background, width, window_samples=len(scene.t),
+    v0 = target_speeds(scene)
+    bg = Background(scene.others, scene_dt(scene), cfg.dt, cfg.background, width, window_samples=len(scene.t),
                     extend_s=cfg.extend_s)
-    every = int(round(cfg.decision_dt / cfg.dt))
     times = run_times(scene, cfg)
-    n = int(round(times[-1] / cfg.dt))
+    n = last_step(scene, cfg)
     sample = {int(round(ti / cfg.dt)): i for i, ti in enumerate(times)}
-    out = {r: {f: [] for f in ("x", "y", "vx", "vy")} for r in tr}
+    steps = {r: {f: [] for f in FIELDS} for r in ROLES}
     others: dict[str, dict[str, list[float]]] = {}
     for d in drivers.values():
         d.reset()
-    cmd = {r: Command(0.0) for r in tr}
-    in_lane_since, settled = None, False
-    struck: set[str] = set()  # vehicles already hit (a replayed one passes through: counted once)
-    end, hit, fault = "end", "", False
+    cmd = {r: Command(0.0) for r in ROLES}
+    judge = Judge(cfg)
     for k in range(n + 1):
         t = k * cfg.dt
-        mine = {r: Body(tr[r].vid, cars[r].state, tr[r].length, tr[r].width, True) for r in tr}
+        mine = bodies(scene, {r: cars[r].state for r in ROLES})
         around = bg.bodies()
+        for r in ROLES:
+            for f in FIELDS:
+                steps[r][f].append(getattr(cars[r].state, f))
         if k in sample:
-            for r in tr:
-                for f in out[r]:
-                    out[r][f].append(getattr(cars[r].state, f))
             for b in around:
                 o = others.setdefault(b.vid, {f: [] for f in ("t", "x", "y", "vx", "vy", "length")})
                 for f, v in (("t", times[sample[k]]), ("x", b.state.x), ("y", b.state.y), ("vx", b.state.vx),
                              ("vy", b.state.vy), ("length", b.length)):
                     o[f].append(float(v))
-        in_lane = abs(cars["lcv"].state.y) <= cfg.lane_tol
-        in_lane_since = (in_lane_since if in_lane_since is not None else t) if in_lane else None
-        settled = settled or (in_lane_since is not None and t - in_lane_since >= cfg.settle_s - 1e-9)
-        for r in ("lkv", "lcv"):
-            other = collision(mine[r], around + [mine["lcv" if r == "lkv" else "lkv"]])
-            if other is None or other.vid in struck:
-                continue
-            struck.add(other.vid)
-            blame = other.modelled or at_fault(mine[r], other, cfg.dt)  # the two modelled vehicles: one of them
-            if not hit or (blame and not fault):
-                hit, fault = other.vid, blame
-            if blame or other.modelled:
-                end = "collision"
-                break
-        if end == "collision" or k == n:
+        if judge.add(t, mine, around) or k == n:
             break
-        if k % every == 0:
-            for r in ("lkv", "lcv"):
+        if k % cfg.decision_every == 0:
+            for r in ROLES:
                 o = "lcv" if r == "lkv" else "lkv"
                 c = drivers[r].decide(Observation(t, cars[r].state, cars[o].state, v0[r], width, 0.0))
-                if cfg.safe_distance:
-                    c = Command(min(c.ax, safe_distance_bound(mine[r], around + [mine[o]], width)), c.ay)
-                cmd[r] = c
-        for r in ("lkv", "lcv"):
+                cmd[r] = bounded(c, r, mine, around, width, cfg)
+        for r in ROLES:
             cars[r].step(cmd[r].ax, cmd[r].ay, cfg.dt)
         if isinstance(lcv_driver, ConstantVelocity):  # the null LCV keeps the human's lateral path
             after = t + cfg.dt > scene.t[-1]
@@ -134,16 +107,12 @@ def run_scene(scene, lkv_driver, lcv_driver, cfg: SceneConfig = SceneConfig()) -
             s = cars["lcv"].state
             cars["lcv"].state = VehicleState(s.x, y, s.vx, vy, s.ax, 0.0, math.atan2(vy, max(s.vx, 1e-6)))
         bg.step(list(mine.values()))
-    arr = lambda d: {f: np.array(v, float) for f, v in d.items()}  # noqa: E731
-    return SceneRun(arr(out["lkv"]), arr(out["lcv"]), {vid: arr(o) for vid, o in others.items()}, end, hit, fault,
-                    settled)
-
-
-def run_times(scene, cfg: SceneConfig) -> np.ndarray:
-    """The sample times of a run: the recording's, then on at its step for ``extend_s``."""
-    dt = float(np.median(np.diff(scene.t)))
-    extra = int(round(cfg.extend_s / dt))
-    return np.concatenate([scene.t, scene.t[-1] + dt * np.arange(1, extra + 1)])
+    full = {r: {f: np.array(v, float) for f, v in d.items()} for r, d in steps.items()}
+    at = [k for k in sorted(sample) if k < len(full["lkv"]["x"])]
+    sampled = {r: {f: v[at] for f, v in full[r].items() if f in ("x", "y", "vx", "vy")} for r in ROLES}
+    return SceneRun(full, sampled["lkv"], sampled["lcv"],
+                    {vid: {f: np.array(v, float) for f, v in o.items()} for vid, o in others.items()},
+                    judge.end, judge.hit, judge.fault, judge.settled)
 
 
 def human(scene) -> dict[str, Any]:
