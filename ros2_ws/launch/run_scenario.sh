@@ -7,6 +7,7 @@
 #   2 a node could not start (bad parameter, missing or mismatched policy file), 64 bad usage.
 #
 #   ros2_ws/launch/run_scenario.sh --lkv sdp|idm --lcv sdp|gt --seed 7 --out bags/run7
+#   ros2_ws/launch/run_scenario.sh --scene commonroad_ngsim/USA_US101-22_1_T-1.xml:645@4.5s --out bags/scene
 #
 # DIR (--out) becomes a rosbag2 bag folder (metadata.yaml and DIR_0.mcap, written by mcap_recorder)
 # holding also the run's summary.json, its Rerun recording run.rrd, clock_stats.json and logs/.
@@ -33,6 +34,11 @@ options:
   --lcv-policy P           SDP policy for the LCV (the same forms; ZOO@beta_agg=...)
   --seed N                 initial conditions and sensing noise (default 0)
   --condition C            nominal (default) or harsh
+  --scene KEY              a real scene instead of Table I: both vehicles start where the people were, among the
+                           other recorded vehicles (traffic_player, /traffic/<name>/odom); KEY as `policy-tools
+                           scenes` prints it (relative to $LANE_CHANGE_DATA or ../shared/data, or a path)
+  --background log|idm     --scene: the others replayed from the log (default) or reactive (IDM)
+  --no-safe-distance       --scene: the models do not keep a safe distance to the vehicle ahead (on by default)
   --out DIR                the run's bag folder, which must not exist yet (default bags/LKV-LCV-SEED-TIME)
   --no-record              do not record (no bag, no run.rrd)
   --no-rrd                 record, but do not convert the bag to run.rrd
@@ -56,11 +62,11 @@ EOF
 
 LKV=sdp; LCV=sdp; LKV_POLICY=""; LCV_POLICY=""; SEED=0; CONDITION=nominal; OUT=""; DURATION=20.0
 DT=0.05; DECISION_DT=0.1; MODEL=point_mass; HUMAN_MODEL=ks; MODE=lockstep; SPEED=1.0; ONLY=all; START_DELAY=
-RECORD=1; RRD=1; RERUN=""; ARGS="$*"; INPUT=keyboard; JOY_PUBLISHER=1
+RECORD=1; RRD=1; RERUN=""; ARGS="$*"; INPUT=keyboard; JOY_PUBLISHER=1; SCENE=""; BACKGROUND=log; SAFE_DISTANCE=true
 while [ $# -gt 0 ]; do
   case "$1" in  # an option that takes a value must have one (not the next option)
     --lkv|--lcv|--lkv-policy|--lcv-policy|--seed|--condition|--out|--duration|--dt|--decision-dt|--vehicle-model|\
-    --human-vehicle-model|--only|--start-delay|--input|--rerun)
+    --human-vehicle-model|--only|--start-delay|--input|--rerun|--scene|--background)
       if [ $# -lt 2 ] || [[ "$2" == --* ]]; then
         echo "run_scenario.sh: $1 needs a value (see --help)" >&2; exit 64
       fi ;;
@@ -87,12 +93,23 @@ while [ $# -gt 0 ]; do
     --no-joy-publisher) JOY_PUBLISHER=0; shift ;;
     --no-rrd) RRD=0; shift ;;
     --rerun) RERUN="$2"; shift 2 ;;
+    --scene) SCENE="$2"; shift 2 ;;
+    --background) BACKGROUND="$2"; shift 2 ;;
+    --no-safe-distance) SAFE_DISTANCE=false; shift ;;
     -h|--help) usage; exit 0 ;;
     *) echo "run_scenario.sh: unknown option $1 (see --help)" >&2; exit 64 ;;
   esac
 done
 case "$LKV" in sdp|idm|human) ;; *) echo "run_scenario.sh: --lkv must be sdp, idm or human, got '$LKV'" >&2; exit 64 ;; esac
 case "$LCV" in sdp|gt|human) ;; *) echo "run_scenario.sh: --lcv must be sdp, gt or human, got '$LCV'" >&2; exit 64 ;; esac
+case "$BACKGROUND" in log|idm) ;; *) echo "run_scenario.sh: --background must be log or idm, got '$BACKGROUND'" >&2; exit 64 ;; esac
+if [ -z "$SCENE" ] && { [ "$BACKGROUND" != log ] || [ "$SAFE_DISTANCE" != true ]; }; then
+  echo "run_scenario.sh: --background and --no-safe-distance are options of --scene" >&2; exit 64
+fi
+if [ -n "$SCENE" ] && [ "$MODEL" != point_mass ]; then  # the batch scene runs are point masses (eq. 5)
+  echo "run_scenario.sh: --scene runs the models as point masses (as evaluate --scenes); --vehicle-model is for Table I" >&2; exit 64
+fi
+[[ "$SCENE" != *"'"* ]] || { echo "run_scenario.sh: --scene must not contain a quote" >&2; exit 64; }
 case "$HUMAN_MODEL" in point_mass|ks|st) ;; *) echo "run_scenario.sh: --human-vehicle-model must be point_mass, ks or st, got '$HUMAN_MODEL'" >&2; exit 64 ;; esac
 [[ "$SEED" =~ ^[0-9]+$ ]] && [ ${#SEED} -le 10 ] && [ "$SEED" -le 4294967295 ] ||
   { echo "run_scenario.sh: --seed must be an integer in [0, 4294967295], got '$SEED'" >&2; exit 64; }
@@ -265,6 +282,7 @@ if want core; then  # the clock first: it makes sure no other run uses this ROS 
   [ $RECORD = 1 ] && AWAIT=mcap_recorder
   [ -n "$RERUN" ] && AWAIT="${AWAIT:+$AWAIT,}rerun_bridge"
   start sim_clock sim_clock "${COMMON[@]}" -p "mode:=$MODE" -p "speed:=$SPEED" -p "t_max:=$DURATION" \
+    -p "traffic:=$([ -n "$SCENE" ] && echo true || echo false)" \
     -p "hold_start_s:=$START_DELAY" -p "stats_file:=$OUT/clock_stats.json" -p "human:='$HUMAN'" \
     -p "await_observers:='$AWAIT'" -p "ready_file:=$OUT/logs/.domain_checked" -p "fault_file:=$OUT/logs/clock_fault.json" \
     -p "moving_file:=$OUT/logs/.moving"
@@ -285,6 +303,9 @@ if want core; then  # the clock first: it makes sure no other run uses this ROS 
   done
 fi
 RUN_TOPICS=/clock,/run/status,/run/initial_conditions,/lkv/odom,/lcv/odom,/lkv/accel,/lcv/accel,/lkv/cmd,/lcv/cmd
+[ -n "$SCENE" ] && RUN_TOPICS="$RUN_TOPICS,/traffic/vehicles,/traffic/status"
+SCENE_ARGS=()
+[ -n "$SCENE" ] && SCENE_ARGS=(-p "scene:='$SCENE'" -p "background:=$BACKGROUND")
 if want core && [ $RECORD = 1 ]; then
   start mcap_recorder mcap_recorder -p "out:=$OUT" -p "required_topics:=$RUN_TOPICS" \
     -p "run_args:='${ARGS//\'/}'"
@@ -295,7 +316,9 @@ fi
 if want core; then
   start scenario_supervisor scenario_supervisor "${COMMON[@]}" -p "domain_checked:=true" -p "seed:=$SEED" -p "condition:=$CONDITION" \
     -p "t_max:=$DURATION" -p "decision_dt:=$DECISION_DT" -p "vehicle_model:=$MODEL" -p "out:=$OUT" \
-    -p "lkv_model:=$LKV${LKV_POLICY:+:$LKV_POLICY}" -p "lcv_model:=$LCV${LCV_POLICY:+:$LCV_POLICY}"
+    -p "lkv_model:=$LKV${LKV_POLICY:+:$LKV_POLICY}" -p "lcv_model:=$LCV${LCV_POLICY:+:$LCV_POLICY}" \
+    "${SCENE_ARGS[@]}" ${SCENE:+-p "safe_distance:=$SAFE_DISTANCE"}
+  [ -n "$SCENE" ] && start traffic_player traffic_player "${COMMON[@]}" "${SCENE_ARGS[@]}"
 fi
 if [ "$ONLY" != all ]; then  # say what this host waits for, and how long (sim_clock's startup_timeout_s)
   others=""; for g in core lkv lcv; do want "$g" || others="${others:+$others, }$g"; done

@@ -18,6 +18,7 @@ EXECUTABLES = {
     "mcap_recorder": "mcap_recorder",
     "bag_player": "bag_player",
     "rerun_bridge": "rerun_bridge",
+    "traffic_player": "traffic_player",
     "bag_tools": "sim_bridge.recording.cli:main",  # ROS-free, from the root project
     "teleop_keyboard": "teleop_keyboard",
     "teleop_joystick": "teleop_joystick",

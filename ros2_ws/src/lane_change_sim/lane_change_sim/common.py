@@ -27,6 +27,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from std_msgs.msg import String
 
 from policy_tools.lifetime import die_with_parent
+from sim_bridge.core.traffic import Body
 from sim_bridge.core.vehicle import VehicleState
 
 #: reliable, keep-last 1000: replies from several publishers on one topic must not overwrite each other, and
@@ -387,3 +388,52 @@ def run(make: Callable[[], Node], argv: list[str] | None = None) -> int:
         if rclpy.ok():
             rclpy.try_shutdown()
     return code
+
+
+def traffic_name(vid: str) -> str:
+    """A recorded vehicle's id as a ROS name token (``v`` and the id, other characters as ``_``)."""
+    return "v" + "".join(c if c.isalnum() else "_" for c in vid)
+
+
+class TrafficView:
+    """The other vehicles of a scene run as a node receives them: the list on ``/traffic/vehicles`` (latched JSON:
+    id, topic, length, width of each), each one's ``/traffic/<name>/odom``, and ``/traffic/status`` per step
+    naming those on the road.  ``ready(k)`` once all of step k are in; ``on_update`` is called on each message."""
+
+    def __init__(self, node: Node, on_update: Callable[[], None]) -> None:
+        self.node, self.on_update = node, on_update
+        self.sizes: dict[str, tuple[float, float]] = {}
+        self.odom: dict[str, dict[int, Odometry]] = {}
+        self.present: dict[int, list[str]] = {}
+        self.dt_ns = node.dt_ns
+        node.create_subscription(String, "/traffic/vehicles", self._on_list, LATCHED)
+        node.create_subscription(DiagnosticArray, "/traffic/status", self._on_status, RELIABLE)
+
+    def _on_list(self, msg: String) -> None:
+        if self.sizes:
+            return
+        for v in json.loads(msg.data):
+            self.sizes[v["id"]] = (float(v["length"]), float(v["width"]))
+            self.odom[v["id"]] = {}
+            self.node.create_subscription(Odometry, v["topic"], lambda m, vid=v["id"]: self._on_odom(vid, m), RELIABLE)
+        self.on_update()
+
+    def _on_odom(self, vid: str, m: Odometry) -> None:
+        self.odom[vid][step_of(m.header.stamp, self.dt_ns)] = m
+        self.on_update()
+
+    def _on_status(self, d: DiagnosticArray) -> None:
+        ids = next((kv.value for kv in d.status[0].values if kv.key == "present"), "") if d.status else ""
+        self.present[step_of(d.header.stamp, self.dt_ns)] = [i for i in ids.split(",") if i]
+        self.on_update()
+
+    def ready(self, k: int) -> bool:
+        return k in self.present and all(k in self.odom.get(v, {}) for v in self.present[k])
+
+    def bodies(self, k: int) -> list:
+        """The vehicles on the road at step k (call once ``ready(k)``); older steps are forgotten."""
+        out = [Body(v, from_odometry(self.odom[v][k]), *self.sizes[v]) for v in self.present[k]]
+        for v in self.odom:
+            for old in [j for j in self.odom[v] if j < k - 2]:
+                del self.odom[v][old]
+        return out

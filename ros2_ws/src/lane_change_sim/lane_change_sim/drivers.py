@@ -3,7 +3,10 @@
 Each subscribes to both vehicles' odometry and, for every step k once both states at t_k are in,
 publishes ``cmd`` (geometry_msgs/AccelStamped, a_X and a_Y in the road frame) stamped t_k: a new
 decision every ``decision_dt``, the held command in between.  Harsh runs add the core's seeded sensing
-noise to the opponent's state, exactly as the in-process simulation does.
+noise to the opponent's state, exactly as the in-process simulation does.  On a real scene (the initial
+conditions name one) the driver also waits for the other vehicles of the step (``/traffic/...``) and bounds
+its longitudinal command to keep a safe distance to the vehicle ahead in its lane, as the batch run does
+(:func:`sim_bridge.core.scene_run.bounded`).
 """
 from __future__ import annotations
 
@@ -19,6 +22,8 @@ from std_msgs.msg import String
 
 from sim_bridge.core.drivers import Command, GtDriver, GtParams, IdmDriver, IdmParams, Observation, SdpDriver
 from sim_bridge.core.scenario import ScenarioConfig, Sensor, check_steps
+from sim_bridge.core.scene_run import SceneConfig, bounded
+from sim_bridge.core.traffic import Body
 
 from .common import (
     LATCHED,
@@ -26,6 +31,7 @@ from .common import (
     ROLES,
     GettingReady,
     StartupError,
+    TrafficView,
     accel_msg,
     declare,
     dt_to_ns,
@@ -72,6 +78,7 @@ class DriverNode(Node):
         self.create_subscription(String, "/run/initial_conditions", self._on_initial, LATCHED)
         for r in ROLES:
             self.create_subscription(Odometry, f"/{r}/odom", lambda m, r=r: self._on_odom(r, m), RELIABLE)
+        self.traffic: TrafficView | None = None
         stop_on_run_end(self)
 
     def make_driver(self):
@@ -82,8 +89,15 @@ class DriverNode(Node):
             self.initial = json.loads(msg.data)
             cfg = ScenarioConfig(dt=self.dt, decision_dt=self.decision_dt, condition=self.initial["condition"])
             self.sensor = Sensor(int(self.initial["seed"]), self.role, cfg)
-            for k in sorted(set(self.states["lkv"]) & set(self.states["lcv"])):
-                self._step(k)
+            if "scene" in self.initial:
+                self.scene_cfg = SceneConfig(dt=self.dt, decision_dt=self.decision_dt,
+                                             safe_distance=bool(self.initial["safe_distance"]))
+                self.traffic = TrafficView(self, self._retry)
+            self._retry()
+
+    def _retry(self) -> None:
+        for k in sorted(set(self.states["lkv"]) & set(self.states["lcv"])):
+            self._step(k)
 
     def _on_odom(self, role: str, msg: Odometry) -> None:
         k = step_of(msg.header.stamp, self.dt_ns)
@@ -92,7 +106,7 @@ class DriverNode(Node):
             self._step(k)
 
     def _step(self, k: int) -> None:
-        if self.initial is None:
+        if self.initial is None or (self.traffic is not None and k not in self.sent and not self.traffic.ready(k)):
             return
         if k in self.sent:  # a repeated state: repeat the answer (and what it perceived, for late observers)
             self.pub.publish(accel_msg(self.sent[k].ax, self.sent[k].ay, k, self.dt_ns))
@@ -104,9 +118,14 @@ class DriverNode(Node):
         if k % self.every == 0:
             ego = from_odometry(self.states[self.role][k])
             other = self.sensor.observe(from_odometry(self.states[self.other][k]))
-            v0 = self.initial["initial"][f"v_{self.role}"]
+            v0 = self.initial["v0"][self.role] if "v0" in self.initial else self.initial["initial"][f"v_{self.role}"]
             obs = Observation(k * self.dt, ego, other, v0, self.initial["lane_width"], 0.0)
             self.cmd = self.driver.decide(obs)
+            if self.traffic is not None:
+                mine = {r: Body(self.initial["ids"][r], from_odometry(self.states[r][k]), *self.initial["sizes"][r], True)
+                        for r in ROLES}
+                self.cmd = bounded(self.cmd, self.role, mine, self.traffic.bodies(k), self.initial["lane_width"],
+                                   self.scene_cfg)
         self.sent[k] = self.cmd
         self.pub.publish(accel_msg(self.cmd.ax, self.cmd.ay, k, self.dt_ns))
         if k % self.every == 0:

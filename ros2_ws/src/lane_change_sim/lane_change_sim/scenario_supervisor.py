@@ -1,17 +1,21 @@
 """scenario_supervisor: sets the run's initial conditions, judges it with the core's metrics, ends it.
 
 It publishes the initial conditions (``/run/initial_conditions``, latched JSON: seeded Table I or harsh
-starts, or explicit values), a status per step (``/run/status``, diagnostic_msgs/DiagnosticArray: state
+starts, explicit values, or a real scene's: ``scene``, the people's states, target speeds and sizes), a status per step (``/run/status``, diagnostic_msgs/DiagnosticArray: state
 running / collision / completed / timeout / fault), road and vehicle markers (``/run/markers``,
 visualization_msgs/MarkerArray), and at the end ``summary.json`` in ``out`` with the same fields as the
-batch evaluation's per-run summary.
+batch evaluation's per-run summary.  On a real scene it judges with the core's scene judge
+(:class:`sim_bridge.core.scene_run.Judge`: collisions with every vehicle, at fault or not, the lane change)
+and the summary holds the scene's scores against its people (the row ``evaluate --scenes`` writes).
 """
 from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped, Point
 from nav_msgs.msg import Odometry
@@ -19,6 +23,8 @@ from rclpy.node import Node
 from std_msgs.msg import String
 from visualization_msgs.msg import Marker, MarkerArray
 
+from policy_tools.defaults import data_dir
+from policy_tools.scenes import load_scene
 from sim_bridge.core.drivers import Command
 from sim_bridge.core.scenario import (
     CONDITIONS,
@@ -29,7 +35,10 @@ from sim_bridge.core.scenario import (
     initial_conditions,
     summarize,
 )
+from sim_bridge.core.scene_run import Judge, SceneConfig, bodies, last_step, run_times, start_states, target_speeds
+from sim_bridge.core.traffic import BACKGROUNDS
 from sim_bridge.core.vehicle import LENGTH, WIDTH
+from sim_bridge.evaluation.scenes import SceneRun, score
 
 from .common import (
     EXIT_CODES,
@@ -37,6 +46,7 @@ from .common import (
     RELIABLE,
     ROLES,
     StartupError,
+    TrafficView,
     declare,
     dt_to_ns,
     foreign_data,
@@ -81,6 +91,7 @@ class ScenarioSupervisor(Node):
                        for r in ROLES}
         self.out = declare(self, "out", "", "folder for summary.json ('' = do not write)")
         self.dt_ns = dt_to_ns(dt)
+        self.scene = self._load_scene(dt, decision_dt)
         self.trace = Trace(self.cfg)
         self.states: dict[str, dict[int, Odometry]] = {r: {} for r in ROLES}
         self.accels: dict[str, dict[int, tuple[float, float]]] = {r: {} for r in ROLES}
@@ -95,7 +106,7 @@ class ScenarioSupervisor(Node):
         init_pub = self.create_publisher(String, "/run/initial_conditions", LATCHED)
         init_pub.publish(json_msg({"seed": self.seed, "condition": condition, "lane_width": self.cfg.lane_width,
                                    "shoulder": self.cfg.shoulder,
-                                   "initial": vars(self.ic), "dt": dt}))
+                                   "initial": vars(self.ic), "dt": dt, **self._scene_conditions()}))
         for r in ROLES:
             self.create_subscription(Odometry, f"/{r}/odom", lambda m, r=r: self._on_odom(r, m), RELIABLE)
             self.create_subscription(AccelStamped, f"/{r}/accel", lambda m, r=r: self._on_accel(r, m), RELIABLE)
@@ -107,6 +118,40 @@ class ScenarioSupervisor(Node):
         self.driver_events: list[dict] = []
         for r in ROLES:
             self.create_subscription(DiagnosticArray, f"/{r}/driver_status", lambda d, r=r: self._on_driver(r, d), RELIABLE)
+
+    def _load_scene(self, dt: float, decision_dt: float):
+        """The real scene of parameter ``scene`` ('' = Table I), with its run's judge; the road is the scene's."""
+        key = declare(self, "scene", "", "a real scene as policy-tools scenes prints it (FILE:LCV_ID@Ts; '' = Table I)")
+        data = declare(self, "data", "", "the data folder scene files are relative to ('' = $LANE_CHANGE_DATA or "
+                       "../shared/data)")
+        self.scene_cfg = SceneConfig(dt=dt, decision_dt=decision_dt,
+                                     background=declare(self, "background", "log", "a scene's other vehicles: log or "
+                                                        "idm (for the summary; traffic_player plays them)",
+                                                        choices=BACKGROUNDS),
+                                     safe_distance=declare(self, "safe_distance", True, "a scene's models keep a safe "
+                                                           "distance to the vehicle ahead (the drivers apply it)"),
+                                     extend_s=declare(self, "extend_s", SceneConfig.extend_s, "s a scene run goes on "
+                                                      "after the recording", 0.0, 60.0))
+        if not key:
+            return None
+        try:
+            scene = load_scene(key, data or data_dir())
+        except (ValueError, OSError) as exc:
+            raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'scene': {exc}") from None
+        self.cfg = replace(self.cfg, lane_width=scene.lane_width, t_max=last_step(scene, self.scene_cfg) * dt)
+        self.judge = Judge(self.scene_cfg)
+        self.scene_steps: dict[str, list] = {r: [] for r in ROLES}
+        self.traffic = TrafficView(self, self._advance)
+        return scene
+
+    def _scene_conditions(self) -> dict:
+        if self.scene is None:
+            return {}
+        start, v0 = start_states(self.scene), target_speeds(self.scene)
+        tr = {"lkv": self.scene.lkv, "lcv": self.scene.lcv}
+        return {"scene": self.scene.key, "states": {r: [start[r].x, start[r].y, start[r].vx, start[r].vy] for r in ROLES},
+                "v0": v0, "ids": {r: tr[r].vid for r in ROLES}, "sizes": {r: [tr[r].length, tr[r].width] for r in ROLES},
+                "safe_distance": self.scene_cfg.safe_distance, "background": self.scene_cfg.background}
 
     def _refused(self, role: str, topic: str, m: Odometry | AccelStamped) -> bool:
         """End the run as a fault if ``m`` on /role/topic cannot be this run's data (see ``foreign_data``)."""
@@ -143,8 +188,12 @@ class ScenarioSupervisor(Node):
     def _advance(self) -> None:
         while self.exit_code is None and all(self.k in self.states[r] and self.k in self.accels[r] for r in ROLES):
             k = self.k
+            if self.scene is not None and not self.traffic.ready(k):
+                return
             s = {r: from_odometry(self.states[r].pop(k), self.accels[r].pop(k)) for r in ROLES}
             reason = self.trace.add(k * self.cfg.dt, s["lkv"], s["lcv"], self.cmds["lkv"], self.cmds["lcv"])
+            if self.scene is not None:  # the scene's judge decides (Trace keeps the states for the summary)
+                reason = self.trace.end_reason = self._judge_scene(k, s)
             if k % 5 == 0 or reason:
                 self.marker_pub.publish(self._markers(s, k))
             if reason:
@@ -152,6 +201,29 @@ class ScenarioSupervisor(Node):
             else:
                 self._status(k)
             self.k += 1
+
+    def _judge_scene(self, k: int, s: dict) -> str | None:
+        """The scene judge's verdict on step k: collision, or at the last step completed / timeout."""
+        for r in ROLES:
+            self.scene_steps[r].append(s[r])
+        if self.judge.add(k * self.cfg.dt, bodies(self.scene, s), self.traffic.bodies(k)):
+            return "collision"
+        if k >= last_step(self.scene, self.scene_cfg):
+            return "completed" if self.judge.settled else "timeout"
+        return None
+
+    def _scene_summary(self) -> dict:
+        """The scene's row of scenes.csv for this run, and its judge's verdict."""
+        n = len(self.scene_steps["lkv"])
+        times = run_times(self.scene, self.scene_cfg)
+        at = [i for i, t in enumerate(times) if int(round(t / self.cfg.dt)) < n]
+        idx = [int(round(times[i] / self.cfg.dt)) for i in at]
+        arr = {r: {f: np.array([getattr(self.scene_steps[r][j], f) for j in idx]) for f in ("x", "y", "vx", "vy")}
+               for r in ROLES}
+        run = SceneRun({}, arr["lkv"], arr["lcv"], {}, self.judge.end, self.judge.hit, self.judge.fault,
+                       self.judge.settled)
+        row = score(self.scene, run, self.models["lkv"], self.models["lcv"])
+        return {"scene": row, "background": self.scene_cfg.background, "safe_distance": self.scene_cfg.safe_distance}
 
     def _on_driver(self, role: str, d: DiagnosticArray) -> None:
         state, text = status_state(d), d.status[0].message if d.status else ""
@@ -180,6 +252,8 @@ class ScenarioSupervisor(Node):
         meta = {"seed": self.seed, "models": self.models, "initial": vars(self.ic), "source": "ros2"}
         if self.trace.t:
             summary = summarize(self.trace, meta)
+            if self.scene is not None:
+                summary |= self._scene_summary()
         else:
             summary = {**meta, "end_reason": reason}
         if reason == "fault":

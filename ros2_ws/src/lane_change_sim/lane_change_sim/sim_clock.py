@@ -2,7 +2,8 @@
 
 Lockstep (default): /clock moves from t_k to t_{k+1} only after every participant has answered step
 k: each vehicle's state (``/<v>/odom``), each driver's command (``/<v>/cmd``) and the supervisor's
-status (``/run/status``); results then do not depend on CPU speed or network delay.  Real-time mode
+status (``/run/status``), on a real scene also the other vehicles' (``/traffic/status``); results then do
+not depend on CPU speed or network delay.  Real-time mode
 paces the same protocol to the wall clock (``speed`` x real time) for human drivers, and does not wait
 for the drivers of vehicles listed in ``human``.
 
@@ -47,7 +48,7 @@ from .common import (
 
 OWNERS = {"lkv/odom": "/lkv/vehicle_dynamics", "lcv/odom": "/lcv/vehicle_dynamics", "lkv/accel": "/lkv/vehicle_dynamics",
           "lcv/accel": "/lcv/vehicle_dynamics", "lkv/cmd": "the LKV's driver",
-          "lcv/cmd": "the LCV's driver", "run/status": "/scenario_supervisor"}
+          "lcv/cmd": "the LCV's driver", "run/status": "/scenario_supervisor", "traffic/status": "/traffic_player"}
 
 
 class SimClock(Node):
@@ -73,7 +74,9 @@ class SimClock(Node):
         self.owner_names: dict[str, str] = {}  # topic -> the nodes publishing it, looked up once all have answered
         self.dt_ns = dt_to_ns(self.dt)
         humans = {h.strip() for h in human.split(",") if h.strip()}
-        self.topics = [f"{r}/odom" for r in ROLES] + [f"{r}/cmd" for r in ROLES if r not in humans] + ["run/status"]
+        traffic = declare(self, "traffic", False, "a real scene: wait each step for traffic_player's /traffic/status too")
+        self.topics = ([f"{r}/odom" for r in ROLES] + [f"{r}/cmd" for r in ROLES if r not in humans] + ["run/status"]
+                       + (["traffic/status"] if traffic else []))
         self.seen = {t: -1 for t in self.topics}
         self.accel_seen = {r: -1 for r in ROLES}
         self.k = 0
@@ -95,6 +98,9 @@ class SimClock(Node):
             # not awaited (the supervisor's status implies it), but the supervisor waits for it: for the blame
             self.create_subscription(AccelStamped, f"/{r}/accel", lambda m, r=r: self._on_accel(r, m), RELIABLE)
         self.create_subscription(DiagnosticArray, "/run/status", self._on_status, RELIABLE)
+        if traffic:
+            self.create_subscription(DiagnosticArray, "/traffic/status",
+                                     lambda d: self._answer("traffic/status", d.header.stamp), RELIABLE)
         # node -> (what it is doing, progress, when it last said so, when it first did)
         self.preparing: dict[str, tuple[str, str, float, float]] = {}
         self.last_prepare_log = 0.0

@@ -3,7 +3,7 @@
 At /clock t_k it publishes its state at t_k (``odom``, nav_msgs/Odometry; ``accel``, the applied
 acceleration); on the command for step k (``cmd``, geometry_msgs/AccelStamped: a_X, a_Y in the road
 frame) it integrates to t_{k+1}, to publish once the clock gets there.  Initial state: the run's
-initial conditions from the supervisor (``/run/initial_conditions``).
+initial conditions from the supervisor (``/run/initial_conditions``: Table I's, or a real scene's states).
 
 Command watchdog (``cmd_timeout_s`` > 0, set by the launcher in real-time runs): when the command for a
 step has not come ``cmd_timeout_s`` wall seconds after the vehicle published that step (from step 1 on),
@@ -27,7 +27,7 @@ from std_msgs.msg import String
 
 from sim_bridge.core.human import HumanParams, fallback_command
 from sim_bridge.core.scenario import InitialConditions
-from sim_bridge.core.vehicle import make_vehicle
+from sim_bridge.core.vehicle import VehicleState, make_vehicle
 
 from .common import (
     LATCHED,
@@ -85,10 +85,13 @@ class VehicleDynamics(Node):
         if self.model is not None:
             return
         d = json.loads(msg.data)
-        ic = InitialConditions(**d["initial"])
         self.lane_width = float(d["lane_width"])
-        lkv, lcv = ic.states(self.lane_width)
-        self.model = make_vehicle(self.model_kind, lkv if self.role == "lkv" else lcv)
+        if "states" in d:  # a real scene: each vehicle where its person was
+            start = VehicleState(*d["states"][self.role])
+        else:
+            lkv, lcv = InitialConditions(**d["initial"]).states(self.lane_width)
+            start = lkv if self.role == "lkv" else lcv
+        self.model = make_vehicle(self.model_kind, start)
         self._maybe_publish()
 
     def _on_clock(self, msg: Clock) -> None:
