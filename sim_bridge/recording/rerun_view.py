@@ -1,5 +1,6 @@
 """A run in Rerun: the road with its lane markings, the vehicles as oriented boxes (and, thinner, each
-driver's perceived opponent with its 2-sigma position ellipse), their trajectories,
+driver's perceived opponent with its 2-sigma position ellipse; on a real scene, the other vehicles of
+``/traffic/...`` in their sizes, labelled with their ids), their trajectories,
 speed / acceleration / jerk / distance plots, the decision-makers' commands and the run status, on a
 ``sim_time`` timeline, with a blueprint that opens on that layout.
 
@@ -23,6 +24,7 @@ from sim_bridge.core.metrics import distance, footprint
 ROLES = ("lkv", "lcv")
 TRAIL = 600  # trajectory points shown: 30 s at dt 0.05 (a whole default 20 s run)
 COLORS = {"lkv": (66, 135, 245), "lcv": (245, 120, 66)}
+TRAFFIC_COLOR = (60, 200, 190)  # the other vehicles of a real scene
 STATUS_LEVEL = {"running": "INFO", "completed": "INFO", "timeout": "WARN", "collision": "ERROR", "off_road": "ERROR",
                 "fault": "ERROR"}
 SHOULDER = 1.0  # m, the scenario's default (``ScenarioConfig.shoulder``)
@@ -33,6 +35,13 @@ TOPICS = {**{f"/{r}/{k}": t for r in ROLES for k, t in (("odom", "nav_msgs/msg/O
                                                         ("perceived", "nav_msgs/msg/Odometry"))},
           "/run/status": "diagnostic_msgs/msg/DiagnosticArray", "/sim_clock/status": "diagnostic_msgs/msg/DiagnosticArray",
           "/run/initial_conditions": "std_msgs/msg/String"}
+#: a real scene's other vehicles: this latched list (JSON: id, topic, length, width), then each one's odometry
+TRAFFIC_LIST = "/traffic/vehicles"
+
+
+def wanted(topic: str) -> bool:
+    """A topic the view draws: the run's, and a scene's traffic (``/traffic/<name>/odom`` and the list)."""
+    return topic in TOPICS or topic == TRAFFIC_LIST or (topic.startswith("/traffic/") and topic.endswith("/odom"))
 
 
 def blueprint():
@@ -66,6 +75,7 @@ class RunView:
     poses: dict[str, dict[int, tuple[float, float, float]]] = field(default_factory=lambda: {r: {} for r in ROLES})
     accel: dict[str, tuple[int, float]] = field(default_factory=dict)
     road_logged: bool = False
+    traffic: dict[str, tuple[str, float, float]] = field(default_factory=dict)  # topic -> id, length, width
 
     def road(self) -> None:
         """Lane markings (static): solid road edges, the dashed line between the two lanes."""
@@ -98,6 +108,9 @@ class RunView:
         """Log one message of the run (rclpy or rosbags object); ``t_ns`` overrides its header stamp."""
         import rerun as rr
 
+        if topic == TRAFFIC_LIST:
+            self.traffic = {v["topic"]: (v["id"], float(v["length"]), float(v["width"])) for v in json.loads(msg.data)}
+            return
         if topic == "/run/initial_conditions":
             info = json.loads(msg.data)
             self.lane_width = float(info.get("lane_width", self.lane_width))
@@ -113,6 +126,10 @@ class RunView:
             return
         self.rec.set_time("sim_time", duration=t * 1e-9)
         parts = topic.strip("/").split("/")
+        if parts[0] == "traffic":
+            if topic in self.traffic:
+                self._other(parts[1], self.traffic[topic], msg)
+            return
         if topic in ("/run/status", "/sim_clock/status"):
             st = msg.status[0]
             state = next((kv.value for kv in st.values if kv.key == "state"), "")
@@ -154,6 +171,20 @@ class RunView:
         self.rec.log(f"world/perceived_by_{role}/box", rr.LineStrips2D([corners + corners[:1], ellipse.tolist()],
                                                                      colors=col, radii=0.04))
 
+    def _other(self, name: str, size: tuple[str, float, float], m: Any) -> None:
+        """One of a scene's other vehicles: a box of its size, labelled with its recorded id."""
+        import rerun as rr
+
+        vid, length, width = size
+        q = m.pose.pose.orientation
+        yaw = 2.0 * math.atan2(q.z, q.w)
+        x, y = float(m.pose.pose.position.x), float(m.pose.pose.position.y)
+        corners = footprint(x, y, yaw, length, width)
+        self.rec.log(f"world/traffic/{name}/box", rr.LineStrips2D([corners + corners[:1]], colors=TRAFFIC_COLOR,
+                                                                 radii=0.1))
+        self.rec.log(f"world/traffic/{name}/position", rr.Points2D([[x, y]], colors=TRAFFIC_COLOR, radii=0.25,
+                                                                  labels=[vid]))
+
     def _odom(self, role: str, t: int, m: Any) -> None:
         import rerun as rr
 
@@ -186,7 +217,7 @@ def bag_to_rrd(bag: str, out: str, recording_id: str | None = None) -> int:
 
     from policy_tools.data.bag import decode, read_bag
 
-    msgs = list(read_bag(bag, set(TOPICS)))  # read (and check) the bag before the recording is created
+    msgs = [m for m in read_bag(bag) if wanted(m.topic)]  # read (and check) the bag before the recording is created
     rec = rr.RecordingStream("lane_change_sim", recording_id=recording_id or Path(bag).resolve().name)
     rec.save(out, default_blueprint=blueprint())
     view = RunView(rec)

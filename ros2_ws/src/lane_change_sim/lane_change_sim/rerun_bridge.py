@@ -3,9 +3,12 @@
 ``sink``: ``spawn`` starts the native viewer, ``serve`` serves the web viewer on ``web_port`` (and the
 gRPC stream it reads on ``grpc_port``), ``connect`` streams to a running viewer at ``url``, ``save``
 writes ``out`` (an ``.rrd`` file).  Subscribes to both vehicles' ``odom``, ``accel`` and ``cmd``, the
-run status and the initial conditions; stamps are simulation time (the ``sim_time`` timeline).
+run status and the initial conditions, and on a real scene every other vehicle of ``/traffic/vehicles``;
+stamps are simulation time (the ``sim_time`` timeline).
 """
 from __future__ import annotations
+
+import json
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
@@ -13,7 +16,7 @@ from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from std_msgs.msg import String
 
-from sim_bridge.recording.rerun_view import TOPICS, RunView, blueprint
+from sim_bridge.recording.rerun_view import TOPICS, TRAFFIC_LIST, RunView, blueprint
 
 from .common import LATCHED, RELIABLE, StartupError, declare, report_ready, run, stop_on_run_end
 
@@ -53,12 +56,24 @@ class RerunBridge(Node):
         for topic, msgtype in TOPICS.items():
             qos = LATCHED if topic == "/run/initial_conditions" else RELIABLE
             self.create_subscription(CLASSES[msgtype], topic, lambda m, t=topic: self._on(t, m), qos)
-        report_ready(self, lambda: self.seen >= set(TOPICS) - {"/sim_clock/status"})
+        self.scene = False  # a real scene: its traffic list is awaited, then each vehicle's odometry followed
+        self.create_subscription(String, TRAFFIC_LIST, self._on_traffic, LATCHED)
+        report_ready(self, lambda: self.seen >= set(TOPICS) - {"/sim_clock/status"}
+                     and (not self.scene or TRAFFIC_LIST in self.seen))
         stop_on_run_end(self)
 
     def _on(self, topic: str, msg) -> None:
         self.seen.add(topic)
+        if topic == "/run/initial_conditions":
+            self.scene = "scene" in json.loads(msg.data)
         self.view.on_message(topic, msg)
+
+    def _on_traffic(self, msg: String) -> None:
+        if TRAFFIC_LIST in self.seen:
+            return
+        self._on(TRAFFIC_LIST, msg)
+        for v in json.loads(msg.data):
+            self.create_subscription(Odometry, v["topic"], lambda m, t=v["topic"]: self._on(t, m), RELIABLE)
 
     def destroy_node(self) -> None:
         self.rec.flush()
