@@ -5,12 +5,14 @@ Frame (the one ``replay`` uses): x along the target lane, y to its left with the
 y = 0, mirrored so that the LCV comes from +y, x shifted so that the LKV starts at x = 0; t from the window's
 start (the interaction's window: up to 4 s before the crossing, up to 4 s after).  Speeds come from the same
 Savitzky-Golay fit of the positions as the TPM samples.  The origin lane's centre is where the other vehicles
-labelled in it drive (their median offset), else where the LCV drove before the crossing.  The others are
+labelled in it drive (their median offset), else where the LCV drove before the crossing; the road's edges
+are those of the lanes the two people drove in (:attr:`TrafficScene.road_edges`).  The others are
 every vehicle labelled in the origin or the target lane at some sample of the window, each over the samples
 it was recorded in the window, with its length and width.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -66,6 +68,17 @@ class TrafficScene:
     @property
     def lane_width(self) -> float:
         return abs(self.origin_y)
+
+    @property
+    def road_edges(self) -> tuple[float, float]:
+        """(right, left) edges of the lanes the two people drove in during the window: the target and origin lanes,
+        and any lane beyond either that a footprint of theirs reached into (an LCV that changed twice)."""
+        w = self.lane_width
+        top = max(float(np.max(v.y)) + v.width / 2 for v in (self.lcv, self.lkv))
+        bottom = min(float(np.min(v.y)) - v.width / 2 for v in (self.lcv, self.lkv))
+        left = max(1, math.ceil((top - w / 2) / w - 1e-9))
+        right = max(0, math.ceil((-bottom - w / 2) / w - 1e-9))
+        return -(right + 0.5) * w, (left + 0.5) * w
 
     def run_arg(self) -> str:
         return self.key

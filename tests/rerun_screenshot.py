@@ -64,6 +64,7 @@ def screenshot(rrd: Path, chromium: str, web_port: int, grpc_port: int, devtools
     try:
         _wait_http(f"http://127.0.0.1:{web_port}/", 60)
         browser = subprocess.Popen([chromium, *CHROMIUM_FLAGS, f"--remote-debugging-port={devtools_port}",
+                                    f"--remote-allow-origins=http://127.0.0.1:{devtools_port}",  # refused without it
                                     f"--user-data-dir={work / 'chromium-profile'}", "about:blank"],
                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         pages = json.loads(_wait_http(f"http://127.0.0.1:{devtools_port}/json/list", 60))

@@ -1,12 +1,11 @@
 """Recording, replay and viewing: the recorder's bags read by two independent readers, a recorder killed
-mid-run, replay onto DDS, the Rerun recording read back, and the web viewer in a real browser."""
+mid-run, replay onto DDS and the Rerun recording read back (the web viewer in a real browser: test_scenes_dds)."""
 from __future__ import annotations
 
 import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -273,32 +272,6 @@ def test_bag_is_driving_data_for_build_tpm(recorded, tmp_path):
     src = tpm.provenance["sources"][0]
     assert src["format"] == "rosbag2/mcap" and src["interactions"] == 1
     assert tpm.provenance["samples"] > 0
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def test_web_viewer_in_headless_chromium(recorded, tmp_path):
-    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
-    if not chromium:
-        pytest.skip("Debian's chromium is not installed (.ci/run installs it): no real-browser check here")
-    from rerun_screenshot import screenshot
-
-    png = screenshot(recorded / "run.rrd", chromium, _free_port(), _free_port(), _free_port(), tmp_path)
-    artifacts = Path(os.environ.get("TEST_ARTIFACTS", Path(__file__).resolve().parent.parent / "test-artifacts"))
-    artifacts.mkdir(parents=True, exist_ok=True)
-    shutil.copy(png, artifacts / "rerun_web_viewer.png")
-    from PIL import Image
-
-    img = np.asarray(Image.open(png).convert("RGB"), float)
-    assert img.shape[0] >= 600 and img.shape[1] >= 800
-    assert img.std() > 10  # a rendered viewer, not a blank page
-    from rerun_screenshot import shows_both_vehicles
-
-    assert shows_both_vehicles(png.read_bytes()), "the viewer never drew the two vehicles' plots"
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])

@@ -12,6 +12,7 @@ import pytest
 
 from lane_change_cli.main import main
 from policy_tools.scenes import Track, TrafficScene
+from sim_bridge.core.drivers import Command
 from sim_bridge.core.traffic import BRAKE_MAX, Body, at_fault, safe_distance_bound
 from sim_bridge.core.vehicle import VehicleState
 from sim_bridge.evaluation import scenes as sc
@@ -95,6 +96,37 @@ def test_log_traffic_passes_through_reactive_traffic_answers():
     assert idm.others["chaser"]["vx"][-1] < 16.0  # it slowed to about the LKV's speed
 
 
+class SteersRight:
+    """A made-up LCV model: full right, never straightening."""
+
+    name, role = "right", "lcv"
+
+    def reset(self) -> None:
+        pass
+
+    def decide(self, obs):
+        return Command(0.0, -2.0)
+
+
+def test_a_model_beyond_the_lanes_the_people_drove_in_has_left_the_road():
+    """An LCV that keeps steering right crosses the target lane and leaves the road: off_road, at the first step its
+    footprint (turned by its heading) is beyond the right edge's 1 m shoulder (lane width 3.6 m: -1.8 - 1)."""
+    from sim_bridge.core.metrics import lateral_half_extent
+
+    scene = _scene([])
+    assert scene.road_edges == pytest.approx((-1.8, 5.4))  # the people kept to the two lanes
+    run = sc.run_scene(scene, ConstantVelocity("lkv"), SteersRight(), sc.SceneConfig(extend_s=0.0))
+    assert run.end_reason == "off_road" and not run.lane_change
+    y, yaw = run.steps["lcv"]["y"], run.steps["lcv"]["yaw"]
+    edge = [y[i] - lateral_half_extent(yaw[i], 4.5, 1.8) for i in (-2, -1)]
+    assert edge[1] < -2.8 <= edge[0]  # the first step beyond the edge ends it
+    # a person who drove a lane further makes the road a lane wider on that side
+    t = scene.t
+    wide = Track("lkv-id", 0, scene.lkv.x, np.linspace(0.0, -3.6, len(t)), scene.lkv.vx, np.zeros(len(t)), 4.5, 1.8)
+    scene = TrafficScene(scene.key, scene.file, 0, "lcv-id", "lkv-id", 1.0, t, scene.lcv, wide, 3.6, (), 0, 10)
+    assert scene.road_edges == pytest.approx((-1.8 - 3.6, 5.4))
+
+
 def _cli(*args: str) -> str:
     buf = io.StringIO()
     with redirect_stdout(buf):
@@ -141,7 +173,7 @@ def test_evaluate_scenes_scores_against_the_people(data_dir, tmp_path):
         h = ref[r["scene"].rsplit("/", 1)[-1]]
         assert float(r["human_gap"]) == pytest.approx(h["gap"], rel=1e-5)
         assert float(r["human_thw"]) == pytest.approx(h["thw"], rel=1e-5, abs=1e-6)
-        assert r["at_fault"] in ("True", "False") and r["end_reason"] in ("end", "collision")
+        assert r["at_fault"] in ("True", "False") and r["end_reason"] in ("end", "collision", "off_road")
     text = (out / "scenes.md").read_text()
     assert "| idm/gt |" in text and "| constant/constant |" in text
     # the constant LCV keeps the human's lateral path: its trace's y is the recorded y over the window

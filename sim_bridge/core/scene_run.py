@@ -7,7 +7,10 @@ target speed is its recorded initial speed (as in ``replay``); the LKV starts wi
 with its recorded one.  A run lasts the recorded window and ``extend_s`` more (the recordings end as soon as
 0.9 s after the people's crossing: a model that changes lanes later than its human needs the time), or ends
 at a collision the modelled vehicles cause or have with each other; a replayed vehicle that drives into a
-modelled one is counted (not at fault) and the run goes on (:mod:`sim_bridge.core.traffic`).
+modelled one is counted (not at fault) and the run goes on (:mod:`sim_bridge.core.traffic`).  A modelled
+footprint beyond the lanes the people drove in (the target and origin lanes, and one beyond where an LCV
+changed twice) and a ``shoulder`` ends the run ``off_road`` (a lane change that overshoots its target lane
+has failed), as on Table I's road.
 """
 from __future__ import annotations
 
@@ -15,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import metrics
 from .drivers import Command
 from .traffic import Body, at_fault, collision, safe_distance_bound
 from .vehicle import VehicleState
@@ -31,6 +35,7 @@ class SceneConfig:
     lane_tol: float = 0.5  # m: the LCV within this of the target lane's centre ...
     settle_s: float = 1.0  # ... for this long: the lane change is completed
     extend_s: float = 4.0
+    shoulder: float = 1.0  # m beyond the scene's two lanes; a modelled footprint beyond it has left the road
 
     @property
     def decision_every(self) -> int:
@@ -86,7 +91,9 @@ class Judge:
     cfg: SceneConfig
     in_lane_since: float | None = None
     settled: bool = False
-    end: str = "end"  # collision (at fault, or between the modelled vehicles) | end
+    edges: tuple[float, float] = (-1.8, 5.4)  # the scene's road_edges (y of its right and left edges)
+    end: str = "end"  # collision (at fault, or between the modelled vehicles) | off_road | end
+    off_road: str = ""  # the modelled vehicle that left the scene's two lanes
     hit: str = ""  # the first vehicle hit (the first one at fault if any)
     fault: bool = False
     struck: set[str] = field(default_factory=set)  # vehicles already hit (a replayed one passes through: once)
@@ -97,6 +104,13 @@ class Judge:
         self.in_lane_since = (self.in_lane_since if self.in_lane_since is not None else t) if in_lane else None
         self.settled = self.settled or (self.in_lane_since is not None
                                         and t - self.in_lane_since >= self.cfg.settle_s - 1e-9)
+        lo, hi = self.edges[0] - self.cfg.shoulder, self.edges[1] + self.cfg.shoulder
+        for r in ROLES:
+            b = mine[r]
+            half = metrics.lateral_half_extent(b.state.yaw, b.length, b.width)
+            if b.state.y - half < lo or b.state.y + half > hi:
+                self.end, self.off_road = "off_road", r
+                return True
         for r in ROLES:
             other = collision(mine[r], around + [mine["lcv" if r == "lkv" else "lkv"]])
             if other is None or other.vid in self.struck:

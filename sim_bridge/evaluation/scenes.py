@@ -55,7 +55,7 @@ class SceneRun:
     lkv: dict[str, np.ndarray]
     lcv: dict[str, np.ndarray]
     others: dict[str, dict[str, np.ndarray]]  # vid -> t, x, y, vx, vy, length
-    end_reason: str  # collision (at fault, or between the modelled vehicles) | end
+    end_reason: str  # collision (at fault, or between the modelled vehicles) | off_road | end
     collided_with: str
     at_fault: bool
     lane_change: bool
@@ -77,7 +77,7 @@ def run_scene(scene, lkv_driver, lcv_driver, cfg: SceneConfig = SceneConfig()) -
     for d in drivers.values():
         d.reset()
     cmd = {r: Command(0.0) for r in ROLES}
-    judge = Judge(cfg)
+    judge = Judge(cfg, edges=scene.road_edges)
     for k in range(n + 1):
         t = k * cfg.dt
         mine = bodies(scene, {r: cars[r].state for r in ROLES})

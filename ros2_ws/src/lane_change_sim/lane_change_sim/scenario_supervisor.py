@@ -139,7 +139,7 @@ class ScenarioSupervisor(Node):
         except (ValueError, OSError) as exc:
             raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'scene': {exc}") from None
         self.cfg = replace(self.cfg, lane_width=scene.lane_width, t_max=last_step(scene, self.scene_cfg) * dt)
-        self.judge = Judge(self.scene_cfg)
+        self.judge = Judge(self.scene_cfg, edges=scene.road_edges)
         self.scene_steps: dict[str, list] = {r: [] for r in ROLES}
         self.traffic = TrafficView(self, self._advance)
         return scene
@@ -207,7 +207,8 @@ class ScenarioSupervisor(Node):
         for r in ROLES:
             self.scene_steps[r].append(s[r])
         if self.judge.add(k * self.cfg.dt, bodies(self.scene, s), self.traffic.bodies(k)):
-            return "collision"
+            self.trace.off_road = self.judge.off_road or None
+            return self.judge.end
         if k >= last_step(self.scene, self.scene_cfg):
             return "completed" if self.judge.settled else "timeout"
         return None
