@@ -19,7 +19,7 @@ from sim_bridge.evaluation import report
 from sim_bridge.evaluation.batch import LCV_CHOICES, LKV_CHOICES, aggregate, check_runs, run_batch, run_one
 
 from . import scenes as scene_options
-from .common import sources_of
+from .common import sdp_policies, sources_of
 
 DEFAULT_PAIRS = "idm/gt,idm/sdp,sdp/gt,sdp/sdp"
 LKV_NAMES = (*LKV_CHOICES, "constant")  # constant: on real scenes only
@@ -261,22 +261,6 @@ def _human_data(a: argparse.Namespace):
     return cases, per, fold, TPM.load(tpm_path(a.role))
 
 
-def _sdp_policies(role: str, arg: str, per, fold, shipped, progress: bool = True) -> dict[int, object]:
-    from policy_tools import load_policy
-    from policy_tools.cache import policies_dir
-    from policy_tools.defaults import config_path
-    from policy_tools.mdp import MDPConfig
-    from policy_tools.validation import fold_tpms
-    from policy_tools.zoo import Job, solve_many
-
-    if arg.endswith(".npz"):
-        return {-1: load_policy(arg)}
-    cfg = MDPConfig.load(config_path(role, arg))
-    tpms = fold_tpms(per, fold, shipped)
-    files = solve_many([Job(cfg, tpms[f]) for f in sorted(tpms)], policies_dir(), progress=progress)
-    return {f: load_policy(p) for f, p in zip(sorted(tpms), files)}
-
-
 def run_replay(a: argparse.Namespace) -> int:
     from sim_bridge.evaluation import replay as rp
 
@@ -289,7 +273,7 @@ def run_replay(a: argparse.Namespace) -> int:
     models = {}
     for name in names:
         kind, _, arg = name.partition(":")
-        models[name] = (rp.sdp(a.role, _sdp_policies(a.role, arg, per, fold, shipped)) if kind == "sdp"
+        models[name] = (rp.sdp(a.role, sdp_policies(a.role, arg, per, fold, shipped)) if kind == "sdp"
                         else rp.baseline(a.role, name))
     a.out.mkdir(parents=True, exist_ok=True)
     rows, trajs = [], {}

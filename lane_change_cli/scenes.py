@@ -8,7 +8,7 @@ import sys
 from collections import Counter
 from pathlib import Path
 
-from .common import sources_of
+from .common import sdp_policies, sources_of
 
 SCENE_COLUMNS = ("key", "file", "group", "lcv_id", "lkv_id", "t_cross", "lead_in_s", "others", "run_arg")
 DEFAULT_SCENE_PAIRS = "sdp/sdp,idm/gt,constant/constant"
@@ -114,8 +114,6 @@ def _drivers(pairs, col, fold, folds: int, progress: bool):
     from sim_bridge.evaluation import replay as rp
     from sim_bridge.evaluation.batch import make_driver
 
-    from .evaluation import _sdp_policies
-
     notes = []
     made: dict[tuple[str, str], object] = {}
     for role in ("lkv", "lcv"):
@@ -133,7 +131,7 @@ def _drivers(pairs, col, fold, folds: int, progress: bool):
                 notes.append(f"{role.upper()} {name}: the policy file as given (not held out)")
             elif overlap:
                 per = [tpm_samples([it], role, STEP_S) for it in col.interactions]
-                made[role, name] = rp.sdp(role, _sdp_policies(role, arg, per, fold, shipped, progress))
+                made[role, name] = rp.sdp(role, sdp_policies(role, arg, per, fold, shipped, progress))
                 notes.append(f"{role.upper()} {name}: held out: the policy of each of {folds} grouped folds solved against a "
                              f"TPM of the other folds (the shipped TPMs saw {len(overlap)} of these files)")
             else:

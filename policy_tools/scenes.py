@@ -147,7 +147,7 @@ def scenes_of(col: Collection, root: Path | None = None, s: ExtractSettings = Ex
     out = []
     for it, g, read in zip(col.interactions, col.groups, col.scenes):
         src = Path(it.source)
-        name = str(src.relative_to(root)) if root and src.is_relative_to(root) else str(src)
+        name = str(src.relative_to(root)) if root and src.is_relative_to(root) else str(src.resolve())  # runnable anywhere
         out.append(scene_of(it, g, read, name, s))
     return out
 
