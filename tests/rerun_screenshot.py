@@ -18,7 +18,7 @@ from pathlib import Path
 
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                   "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic",
-                  "--window-size=1400,900", "--enable-unsafe-swiftshader"]
+                  "--window-size=1000,700", "--enable-unsafe-swiftshader"]  # software rendering: a smaller page draws faster
 
 
 def _wait_http(url: str, timeout: float) -> bytes:

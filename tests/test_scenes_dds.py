@@ -111,7 +111,7 @@ def test_web_viewer_shows_the_scene(scene_run, tmp_path):
     artifacts.mkdir(parents=True, exist_ok=True)
     shutil.copy(png, artifacts / "rerun_web_viewer_scene.png")
     img = np.asarray(Image.open(png).convert("RGB"), float)
-    assert img.shape[0] >= 600 and img.shape[1] >= 800 and img.std() > 10  # a rendered viewer, not a blank page
+    assert img.shape[0] >= 500 and img.shape[1] >= 900 and img.std() > 10  # a rendered viewer, not a blank page
     data = png.read_bytes()
     assert shows_both_vehicles(data), "the viewer never drew the two vehicles"
     assert colour_pixels(data, TRAFFIC_COLOR) >= 200, "the scene's other vehicles are not on screen"
