@@ -116,10 +116,11 @@ def _drivers(pairs, col, fold, folds: int, progress: bool):
 
     notes = []
     made: dict[tuple[str, str], object] = {}
+    scene_files = [r for r in col.records if r["interactions"] > r["duplicates"]]  # the files the scenes come from
     for role in ("lkv", "lcv"):
         shipped = TPM.load(tpm_path(role))
         seen = {s["sha256"] for s in shipped.provenance.get("sources", [])}
-        overlap = sorted(r["file"] for r in col.records if r["sha256"] in seen and r["interactions"])
+        overlap = [r["file"] for r in scene_files if r["sha256"] in seen]  # by content, wherever the file is
         for name in dict.fromkeys(p[0 if role == "lkv" else 1] for p in pairs):
             kind, _, arg = name.partition(":")
             if kind == "constant":
@@ -133,7 +134,8 @@ def _drivers(pairs, col, fold, folds: int, progress: bool):
                 per = [tpm_samples([it], role, STEP_S) for it in col.interactions]
                 made[role, name] = rp.sdp(role, sdp_policies(role, arg, per, fold, shipped, progress))
                 notes.append(f"{role.upper()} {name}: held out: the policy of each of {folds} grouped folds solved against a "
-                             f"TPM of the other folds (the shipped TPMs saw {len(overlap)} of these files)")
+                             f"TPM of the other folds (the shipped TPMs were built from {len(overlap)} of the "
+                             f"{len(scene_files)} files the scenes come from)")
             else:
                 made[role, name] = rp.sdp(role, {-1: load_policy(resolve_policy(role, arg, progress))})
                 notes.append(f"{role.upper()} {name}: the shipped policy (the shipped TPMs saw none of these files)")

@@ -195,3 +195,20 @@ def test_scene_options_that_do_not_combine(tmp_path, capsys, args, message):
     assert main(["evaluate", *args, "--out", str(tmp_path / "x")]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_scenes_from_files_the_shipped_tpms_never_saw_use_the_shipped_policies():
+    """The SDP drivers of a scene evaluation are held out unless the shipped TPMs' provenance lacks every file of the
+    scenes (by content): then the shipped policy, and the note says so (the held-out branch: the README's run)."""
+    from types import SimpleNamespace
+
+    from lane_change_cli.scenes import _drivers
+    from policy_tools.policies import resolve_policy
+
+    unseen = SimpleNamespace(records=[{"file": "new.xml", "sha256": "0" * 64, "interactions": 2, "duplicates": 0}],
+                             interactions=[])
+    factories, notes = _drivers([("sdp", "gt")], unseen, np.zeros(0, int), 5, progress=False)
+    assert notes == ["LKV sdp: the shipped policy (the shipped TPMs saw none of these files)"]
+    driver = factories["sdp", "gt"][0](3)
+    assert driver.policy.meta["tpm_digest"]  # a solved policy, the default one
+    assert driver.policy.meta == type(driver.policy).load(resolve_policy("lkv", "")).meta  # the shipped default
