@@ -114,7 +114,8 @@ def test_web_viewer_shows_the_scene(scene_run, tmp_path):
     assert img.shape[0] >= 500 and img.shape[1] >= 900 and img.std() > 10  # a rendered viewer, not a blank page
     data = png.read_bytes()
     assert shows_both_vehicles(data), "the viewer never drew the two vehicles"
-    assert colour_pixels(data, TRAFFIC_COLOR) >= 200, "the scene's other vehicles are not on screen"
+    # a Table I run shows none of this colour (measured: 0 pixels), this scene about 175
+    assert colour_pixels(data, TRAFFIC_COLOR) >= 50, "the scene's other vehicles are not on screen"
 
 
 def test_a_person_drives_a_real_scene(tmp_path, data_dir):

@@ -96,7 +96,9 @@ class DriverNode(Node):
             self._retry()
 
     def _retry(self) -> None:
-        for k in sorted(set(self.states["lkv"]) & set(self.states["lcv"])):
+        """Answer the steps whose states are all in now (not again the ones answered: the traffic calls this on
+        each of its messages)."""
+        for k in sorted(set(self.states["lkv"]) & set(self.states["lcv"]) - set(self.sent)):
             self._step(k)
 
     def _on_odom(self, role: str, msg: Odometry) -> None:

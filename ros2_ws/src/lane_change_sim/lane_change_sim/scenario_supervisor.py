@@ -1,8 +1,9 @@
 """scenario_supervisor: sets the run's initial conditions, judges it with the core's metrics, ends it.
 
 It publishes the initial conditions (``/run/initial_conditions``, latched JSON: seeded Table I or harsh
-starts, explicit values, or a real scene's: ``scene``, the people's states, target speeds and sizes), a status per step (``/run/status``, diagnostic_msgs/DiagnosticArray: state
-running / collision / completed / timeout / fault), road and vehicle markers (``/run/markers``,
+starts, explicit values, or a real scene's: ``scene``, the people's states, target speeds and sizes), a
+status per step (``/run/status``, diagnostic_msgs/DiagnosticArray: state running / collision / completed /
+timeout / off_road / fault), road and vehicle markers (``/run/markers``,
 visualization_msgs/MarkerArray), and at the end ``summary.json`` in ``out`` with the same fields as the
 batch evaluation's per-run summary.  On a real scene it judges with the core's scene judge
 (:class:`sim_bridge.core.scene_run.Judge`: collisions with every vehicle, at fault or not, the lane change)
@@ -206,8 +207,10 @@ class ScenarioSupervisor(Node):
         """The scene judge's verdict on step k: collision, or at the last step completed / timeout."""
         for r in ROLES:
             self.scene_steps[r].append(s[r])
+        self.trace.collision_time = self.trace.off_road = None  # Table I's own verdicts (default sizes, no traffic)
         if self.judge.add(k * self.cfg.dt, bodies(self.scene, s), self.traffic.bodies(k)):
             self.trace.off_road = self.judge.off_road or None
+            self.trace.collision_time = k * self.cfg.dt if self.judge.end == "collision" else None
             return self.judge.end
         if k >= last_step(self.scene, self.scene_cfg):
             return "completed" if self.judge.settled else "timeout"
