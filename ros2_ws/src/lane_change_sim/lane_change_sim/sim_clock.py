@@ -103,6 +103,7 @@ class SimClock(Node):
                                      lambda d: self._answer("traffic/status", d.header.stamp), RELIABLE)
         # node -> (what it is doing, progress, when it last said so, when it first did)
         self.preparing: dict[str, tuple[str, str, float, float]] = {}
+        self.waiting_for_cmd: dict[str, int] = {}  # role -> the step its vehicle still waits for a command of
         self.last_prepare_log = 0.0
         for r in ROLES:
             self.create_subscription(DiagnosticArray, f"/{r}/driver_status", self._on_driver_status, RELIABLE)
@@ -130,6 +131,10 @@ class SimClock(Node):
 
     def _on_driver_status(self, d: DiagnosticArray) -> None:
         state = status_state(d)
+        if d.status and state == "waiting":  # a vehicle never got its command of that step (see vehicle_dynamics)
+            role = d.status[0].name.strip("/").split("/")[0]
+            self.waiting_for_cmd[role] = step_of(d.header.stamp, self.dt_ns)
+            return
         if not d.status or state not in ("preparing", "ready"):
             return  # a person's driver reporting its fallback: not this clock's business
         st, now = d.status[0], time.monotonic()
@@ -237,8 +242,10 @@ class SimClock(Node):
         if waited > limit:
             missing = [t for t, s in self.seen.items() if s < self.k]
             # every answer of a step needs both vehicles' states: a vehicle that did not move holds up the
-            # others, so it alone is named
-            missing = [t for t in missing if t.endswith("/odom")] or missing
+            # others, so it alone is named, unless it said it still waits for its driver's last command
+            missing = [f"{t.split('/')[0]}/cmd" if t.endswith("/odom") and
+                       self.waiting_for_cmd.get(t.split("/")[0]) == self.k - 1 else t for t in missing]
+            missing = list(dict.fromkeys([t for t in missing if t.endswith("/odom")] or missing))
             if "run/status" in missing:  # the supervisor judges a step once both vehicles' accelerations are in too
                 missing = [f"{r}/accel" for r in ROLES if self.accel_seen[r] < self.k] or missing
             nodes = [self.owner_names.get(t, OWNERS[t]) for t in missing] + [f"/{o}" for o in sorted(self.awaited)]

@@ -75,6 +75,10 @@ class VehicleDynamics(Node):
         self.status_pub = self.create_publisher(DiagnosticArray, "driver_status", RELIABLE)
         self.other_k, self.other_at = -1, 0.0  # the other vehicle's latest state: the driver needs both
         self.last_check = time.monotonic()
+        self.behind_since: float | None = None
+        self.reported_behind = -1
+        if self.cmd_timeout == 0:  # lockstep: say when the clock has moved on without this vehicle's command
+            self.create_timer(0.25, self._check_behind, clock=RclClock(clock_type=ClockType.STEADY_TIME))
         if self.cmd_timeout > 0:
             other = "lcv" if self.role == "lkv" else "lkv"
             self.create_subscription(Odometry, f"/{other}/odom", self._on_other_odom, RELIABLE)
@@ -132,6 +136,20 @@ class VehicleDynamics(Node):
         self.model.step(ax, ay, self.dt)
         self.k += 1
         self._maybe_publish()
+
+    def _check_behind(self) -> None:
+        """In lockstep the clock moves past step k only once it has the driver's command for k: a vehicle still at
+        k a second later never got that command (its driver stopped while publishing it), and says so on
+        ``driver_status`` (state ``waiting``), so that the clock names the driver, not this vehicle."""
+        if self.model is None or self.clock_k <= self.k or self.published != self.k:
+            self.behind_since = None
+            return
+        now = time.monotonic()
+        self.behind_since = self.behind_since or now
+        if now - self.behind_since > 1.0 and self.reported_behind != self.k:
+            self.reported_behind = self.k
+            self._report("waiting", f"no command for step {self.k} from the {self.role.upper()}'s driver, though the "
+                                    f"clock is at step {self.clock_k}")
 
     def _on_other_odom(self, msg: Odometry) -> None:
         k = step_of(msg.header.stamp, self.dt_ns)
