@@ -218,6 +218,8 @@ def bag_to_rrd(bag: str, out: str, recording_id: str | None = None) -> int:
     from policy_tools.data.bag import decode, read_bag
 
     msgs = [m for m in read_bag(bag) if wanted(m.topic)]  # read (and check) the bag before the recording is created
+    # a scene's traffic list first: the recorder may have got the latched list after the first traffic odometry
+    msgs.sort(key=lambda m: m.topic != TRAFFIC_LIST)  # stable: the rest stays in log-time order
     rec = rr.RecordingStream("lane_change_sim", recording_id=recording_id or Path(bag).resolve().name)
     rec.save(out, default_blueprint=blueprint())
     view = RunView(rec)
