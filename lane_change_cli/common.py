@@ -5,6 +5,13 @@ import argparse
 from pathlib import Path
 
 
+def add_sources(p: argparse.ArgumentParser) -> None:
+    """--ngsim and --commonroad, defaulting to the shipped TPMs' sources (see :func:`sources_of`)."""
+    p.add_argument("--ngsim", nargs="+", default=[], metavar="FILE", help="NGSIM files (default: the shipped TPMs' sources)")
+    p.add_argument("--commonroad", nargs="+", default=[], metavar="FILE_OR_DIR",
+                   help="CommonRoad files or folders (default: the shipped TPMs' sources)")
+
+
 def sources_of(a: argparse.Namespace) -> tuple[list[str], list[str], dict[str, str], Path | None]:
     """(NGSIM files, CommonRoad files or folders, excluded names, root) from the options, or the shipped
     TPMs' sources when none is given."""

@@ -19,7 +19,7 @@ from sim_bridge.evaluation import report
 from sim_bridge.evaluation.batch import LCV_CHOICES, LKV_CHOICES, aggregate, check_runs, run_batch, run_one
 
 from . import scenes as scene_options
-from .common import sdp_policies, sources_of
+from .common import add_sources, sdp_policies, sources_of
 
 DEFAULT_PAIRS = "idm/gt,idm/sdp,sdp/gt,sdp/sdp"
 LKV_NAMES = (*LKV_CHOICES, "constant")  # constant: on real scenes only
@@ -225,9 +225,7 @@ DEFAULT_MODELS = {"lkv": "constant,idm,sdp,sdp:conservative,sdp:aggressive",
 def add_human_arguments(p: argparse.ArgumentParser) -> None:
     """Options shared by replay and calibrate: role, sources, folds, output."""
     p.add_argument("--role", choices=("lkv", "lcv"), required=True, help="which vehicle the models drive")
-    p.add_argument("--ngsim", nargs="+", default=[], metavar="FILE", help="NGSIM files (default: the shipped TPMs' sources)")
-    p.add_argument("--commonroad", nargs="+", default=[], metavar="FILE_OR_DIR",
-                   help="CommonRoad files or folders (default: the shipped TPMs' sources)")
+    add_sources(p)
     p.add_argument("--folds", type=option(Range(2, 1000, integer=True)), default=5,
                    help="grouped folds, >= 2: each SDP policy is solved against a TPM of the other folds (default 5)")
     p.add_argument("--out", type=Path, required=True, help="output folder (new or empty)")

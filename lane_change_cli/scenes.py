@@ -8,7 +8,7 @@ import sys
 from collections import Counter
 from pathlib import Path
 
-from .common import sdp_policies, sources_of
+from .common import add_sources, sdp_policies, sources_of
 
 SCENE_COLUMNS = ("key", "file", "group", "lcv_id", "lkv_id", "t_cross", "lead_in_s", "others", "run_arg")
 DEFAULT_SCENE_PAIRS = "sdp/sdp,idm/gt,constant/constant"
@@ -75,12 +75,6 @@ def add_scenes_arguments(p: argparse.ArgumentParser) -> None:
     add_sources(p)
     p.add_argument("--csv", action="store_true", help=f"CSV on stdout, columns {', '.join(SCENE_COLUMNS)}")
     p.add_argument("--why-dropped", action="store_true", help="also list every crossing not kept, with the reason")
-
-
-def add_sources(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--ngsim", nargs="+", default=[], metavar="FILE", help="NGSIM files (default: the shipped TPMs' sources)")
-    p.add_argument("--commonroad", nargs="+", default=[], metavar="FILE_OR_DIR",
-                   help="CommonRoad files or folders (default: the shipped TPMs' sources)")
 
 
 def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
