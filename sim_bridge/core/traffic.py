@@ -106,6 +106,7 @@ class Background:
         if mode not in BACKGROUNDS:
             raise ValueError(f"background must be one of {BACKGROUNDS}, got {mode!r}")
         self.tracks, self.scene_dt, self.dt, self.mode, self.lane_width, self.p = list(tracks), scene_dt, dt, mode, lane_width, params
+        self.by_id = {tr.vid: tr for tr in self.tracks}
         self.window_samples = window_samples if window_samples is not None else max((t.i1 for t in self.tracks), default=0)
         self.extend_s = extend_s
         self.k = 0
@@ -143,7 +144,7 @@ class Background:
             everyone = now + modelled
             t = self.k * self.dt
             for b in now:
-                tr = next(tr for tr in self.tracks if tr.vid == b.vid)
+                tr = self.by_id[b.vid]
                 s = b.state
                 v0 = max(self._recorded(tr, t).vx, 0.5)
                 found = leader(b, everyone, self.lane_width)

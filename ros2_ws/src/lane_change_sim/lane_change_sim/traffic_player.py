@@ -90,10 +90,11 @@ class TrafficPlayer(Node):
         while self.bg.k <= self.clock_k:
             k = self.bg.k
             if k not in self.sent:
+                now = self.bg.bodies()
                 out = [(self.pubs[b.vid], to_odometry(b.state, k, self.dt_ns, f"traffic/{traffic_name(b.vid)}"))
-                       for b in self.bg.bodies()]
+                       for b in now]
                 out.append((self.status_pub, status_msg("traffic_player", "running", "running", k, self.dt_ns,
-                                                        {"present": ",".join(b.vid for b in self.bg.bodies())})))
+                                                        {"present": ",".join(b.vid for b in now)})))
                 for pub, m in out:
                     pub.publish(m)
                 self.sent = {j: v for j, v in self.sent.items() if j >= k - 2}
