@@ -149,13 +149,17 @@ class Trace:
         self.in_lane_since: float | None = None
         self.end_reason: str | None = None
 
-    def add(self, t: float, lkv: VehicleState, lcv: VehicleState, cmd_lkv: Command, cmd_lcv: Command) -> str | None:
-        """Record one step; returns the end reason once the run is over."""
+    def record(self, t: float, lkv: VehicleState, lcv: VehicleState, cmd_lkv: Command, cmd_lcv: Command) -> None:
+        """Record one step, without judging it (a real scene's run is judged by its own judge)."""
         self.t.append(t)
         for role, s in (("lkv", lkv), ("lcv", lcv)):
             self.rows[role].append(tuple(getattr(s, f) for f in self.FIELDS))
         self.cmds["lkv"].append((cmd_lkv.ax, cmd_lkv.ay))
         self.cmds["lcv"].append((cmd_lcv.ax, cmd_lcv.ay))
+
+    def add(self, t: float, lkv: VehicleState, lcv: VehicleState, cmd_lkv: Command, cmd_lcv: Command) -> str | None:
+        """Record one step; returns the end reason once the run is over."""
+        self.record(t, lkv, lcv, cmd_lkv, cmd_lcv)
         if metrics.collide(lkv.x, lkv.y, lkv.yaw, lcv.x, lcv.y, lcv.yaw):
             self.collision_time = t
             self.end_reason = "collision"

@@ -192,8 +192,10 @@ class ScenarioSupervisor(Node):
             if self.scene is not None and not self.traffic.ready(k):
                 return
             s = {r: from_odometry(self.states[r].pop(k), self.accels[r].pop(k)) for r in ROLES}
-            reason = self.trace.add(k * self.cfg.dt, s["lkv"], s["lcv"], self.cmds["lkv"], self.cmds["lcv"])
-            if self.scene is not None:  # the scene's judge decides (Trace keeps the states for the summary)
+            if self.scene is None:
+                reason = self.trace.add(k * self.cfg.dt, s["lkv"], s["lcv"], self.cmds["lkv"], self.cmds["lcv"])
+            else:  # the scene's judge decides; Trace keeps the states for the summary
+                self.trace.record(k * self.cfg.dt, s["lkv"], s["lcv"], self.cmds["lkv"], self.cmds["lcv"])
                 reason = self.trace.end_reason = self._judge_scene(k, s)
             if k % 5 == 0 or reason:
                 self.marker_pub.publish(self._markers(s, k))
@@ -207,8 +209,9 @@ class ScenarioSupervisor(Node):
         """The scene judge's verdict on step k: collision, or at the last step completed / timeout."""
         for r in ROLES:
             self.scene_steps[r].append(s[r])
-        self.trace.collision_time = self.trace.off_road = None  # Table I's own verdicts (default sizes, no traffic)
-        if self.judge.add(k * self.cfg.dt, bodies(self.scene, s), self.traffic.bodies(k)):
+        ended = self.judge.add(k * self.cfg.dt, bodies(self.scene, s), self.traffic.bodies(k))
+        self.trace.in_lane_since = self.judge.in_lane_since  # the summary's lane_change_time
+        if ended:
             self.trace.off_road = self.judge.off_road or None
             self.trace.collision_time = k * self.cfg.dt if self.judge.end == "collision" else None
             return self.judge.end
