@@ -18,8 +18,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	@# uv installs the same packages as pip in a third of the time; pip where uv cannot be had
 	$(BIN)/pip install --quiet uv && $(BIN)/uv pip install --quiet --compile-bytecode --python $(BIN)/python \
-	  -e ".[test,ros]" || \
-	  { $(BIN)/pip install --quiet --upgrade pip && $(BIN)/pip install --quiet -e ".[test,ros]"; }
+	  -e ".[test,ros,peers]" || \
+	  { $(BIN)/pip install --quiet --upgrade pip && $(BIN)/pip install --quiet -e ".[test,ros,peers]"; }
 	touch $(STAMP)
 
 demo: venv

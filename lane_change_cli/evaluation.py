@@ -14,6 +14,8 @@ from policy_tools.checks import check_out_folder
 from policy_tools.defaults import load_human_reference
 from policy_tools.execution import SCHEDULER_HELP
 from policy_tools.values import COUNT, SEED, Range, option, option_list, unique
+from sim_bridge.core.peers import is_peer
+from sim_bridge.core.peers.params import parse_params
 from sim_bridge.core.scenario import CONDITIONS, ScenarioConfig, check_steps
 from sim_bridge.evaluation import report
 from sim_bridge.evaluation.batch import LCV_CHOICES, LKV_CHOICES, aggregate, check_runs, run_batch, run_one
@@ -27,11 +29,16 @@ LCV_NAMES = (*LCV_CHOICES, "constant")
 WORKERS = Range(1, 1024, integer=True)
 
 
+def kind(name: str) -> str:
+    """What a driver name is, without its argument: ``sdp:aggressive`` -> sdp, ``sumo:lc2013@tau=1`` -> sumo:lc2013."""
+    return parse_params(name)[0] if is_peer(name) else name.split(":")[0]
+
+
 def _split_pair(item: str) -> tuple[str, str] | None:
     """LKV/LCV, where either may be a path (sdp:/p/x.npz, sdp:zoo/dir@alpha_agg=0): the split is at the
     first '/' whose right side starts with an LCV decision-maker."""
     for i, ch in enumerate(item):
-        if ch == "/" and item[i + 1:].split(":")[0] in LCV_NAMES and item[:i].split(":")[0] in LKV_NAMES:
+        if ch == "/" and kind(item[i + 1:]) in LCV_NAMES and kind(item[:i]) in LKV_NAMES:
             return item[:i], item[i + 1:]
     return None
 
@@ -44,14 +51,9 @@ def parse_pairs(text: str) -> list[tuple[str, str]]:
         if split is None:
             raise argparse.ArgumentTypeError(f"pair {item!r} is not LKV/LCV with LKV in {LKV_CHOICES} and LCV in "
                                              f"{LCV_CHOICES} (e.g. sdp/gt)")
-        lkv, lcv = split
-        if lkv.split(":")[0] not in LKV_NAMES:
-            raise argparse.ArgumentTypeError(f"pair {item!r}: the LKV must be one of {LKV_CHOICES} (human is not a batch option)")
-        if lcv.split(":")[0] not in LCV_NAMES:
-            raise argparse.ArgumentTypeError(f"pair {item!r}: the LCV must be one of {LCV_CHOICES} (human is not a batch option)")
-        if (lkv, lcv) in pairs:
+        if split in pairs:
             raise argparse.ArgumentTypeError(f"pair {item.strip()!r} is given twice (its runs would count twice)")
-        pairs.append((lkv, lcv))
+        pairs.append(split)
     return pairs
 
 
@@ -60,7 +62,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      "results.csv, table3.md and figures in the style of the paper's Figs. 6-13.")
     p.add_argument("--pairs", type=parse_pairs, default=None,
                    help=f"comma-separated LKV/LCV pairs; LKV in {LKV_CHOICES}, LCV in {LCV_CHOICES}; sdp may name a "
-                        f"character or policy file (sdp:aggressive, sdp:/path/p.npz) (default {DEFAULT_PAIRS})")
+                        f"character or policy file (sdp:aggressive, sdp:/path/p.npz); a peer (sumo:..., highway:...) "
+                        f"takes its library's parameters as @key=value (sumo:lc2013@tau=1.2) (default {DEFAULT_PAIRS})")
     p.add_argument("--runs", type=option(COUNT), default=None, help="runs per pair and condition, >= 1 (default 1000)")
     p.add_argument("--conditions", type=option_list(known=CONDITIONS), default=None,
                    help="comma-separated, each once: nominal (perfect information) and/or harsh (near-collision "
@@ -140,7 +143,8 @@ def run_evaluate(a: argparse.Namespace) -> int:
 
 
 def _character_pairs(a: argparse.Namespace):
-    """(SDP/SDP pairs, LKV characters, LCV characters) of a character study, or None."""
+    """(pairs, LKV characters, LCV characters) of a character study, or None: SDP characters, and peers (a peer
+    name, with its parameters, is a character of its own: sumo:lc2013@lcCooperative=0)."""
     if not (a.lkv_characters or a.lcv_characters):
         return None
     def names(text: str, option: str) -> list[str]:
@@ -150,7 +154,7 @@ def _character_pairs(a: argparse.Namespace):
                 out[-1] += "," + c
             elif c:
                 out.append(c)
-        return ["sdp" if c == "neutral" else f"sdp:{c}" for c in unique(out, option)]
+        return ["sdp" if c == "neutral" else c if is_peer(c) else f"sdp:{c}" for c in unique(out, option)]
     lkv, lcv = names(a.lkv_characters, "--lkv-characters"), names(a.lcv_characters, "--lcv-characters")
     return [(x, y) for x in lkv for y in lcv], lkv, lcv
 
@@ -237,7 +241,8 @@ def add_replay_arguments(p: argparse.ArgumentParser) -> None:
                      "replay.png).")
     add_human_arguments(p)
     p.add_argument("--driver", default="",
-                   help="comma-separated models: constant, idm (LKV), gt (LCV), sdp[:character|:FILE.npz] "
+                   help="comma-separated models: constant, idm (LKV), gt (LCV), sdp[:character|:FILE.npz], the peers "
+                        "sumo:lc2013, sumo:sl2015, highway:idm (LKV), highway:mobil (LCV) with @key=value parameters "
                         f"(default: {DEFAULT_MODELS['lkv']} / {DEFAULT_MODELS['lcv']})")
 
 
@@ -263,7 +268,7 @@ def run_replay(a: argparse.Namespace) -> int:
     from sim_bridge.evaluation import replay as rp
 
     names = unique([m.strip() for m in (a.driver or DEFAULT_MODELS[a.role]).split(",") if m.strip()], "--driver")
-    for name in names:  # every model known before any data is read
+    for name in names:  # every model known (and every peer's library there) before any data is read
         if not name.startswith("sdp"):
             rp.baseline(a.role, name)
     check_out_folder(a.out)

@@ -17,6 +17,7 @@ from policy_tools.execution import SCHEDULER_HELP, SchedulerError
 from policy_tools.npzfile import ModelFileError
 from policy_tools.tpm import DEFAULT_COND_AXES, DEFAULT_OUT_AX, DEFAULT_OUT_AY, TPM, Smoothing, check_size
 from policy_tools.values import COUNT, Range, ValueCheckError, number, option, option_list, unique
+from sim_bridge.core.peers import PeerUnavailable
 
 from . import evaluation as ev
 from . import scenes as scene_options
@@ -420,7 +421,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except (DataError, ConfigError, ModelFileError, FileNotFoundError, SchedulerError, ValueError, OSError,
-            SolveError) as exc:
+            SolveError, PeerUnavailable) as exc:
         if args.debug:
             raise
         print(f"policy-tools {args.command}: error: {exc}", file=sys.stderr)

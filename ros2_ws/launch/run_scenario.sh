@@ -24,8 +24,10 @@ usage() {
   sed -n '2,12p' "$0" | sed 's/^# \{0,1\}//'
   cat <<'EOF'
 options:
-  --lkv sdp|idm|human      the LKV's decision-maker (default sdp)
-  --lcv sdp|gt|human       the LCV's decision-maker (default sdp); human: a person drives it (real time)
+  --lkv sdp|idm|human      the LKV's decision-maker (default sdp); or a peer run by its library (peer_driver):
+                           sumo:lc2013, sumo:sl2015, highway:idm, with @key=value parameters
+  --lcv sdp|gt|human       the LCV's decision-maker (default sdp); human: a person drives it (real time); or a
+                           peer: sumo:lc2013, sumo:sl2015, highway:mobil
   --input keyboard|joystick  how the person drives (default keyboard: teleop_keyboard in this terminal;
                            joystick: teleop_joystick on /joy, fed by joy_publisher unless --no-joy-publisher)
   --no-joy-publisher       /joy comes from elsewhere (the ROS joy driver: ros2 run joy joy_node)
@@ -100,8 +102,13 @@ while [ $# -gt 0 ]; do
     *) echo "run_scenario.sh: unknown option $1 (see --help)" >&2; exit 64 ;;
   esac
 done
-case "$LKV" in sdp|idm|human) ;; *) echo "run_scenario.sh: --lkv must be sdp, idm or human, got '$LKV'" >&2; exit 64 ;; esac
-case "$LCV" in sdp|gt|human) ;; *) echo "run_scenario.sh: --lcv must be sdp, gt or human, got '$LCV'" >&2; exit 64 ;; esac
+case "$LKV" in sdp|idm|human|sumo:lc2013*|sumo:sl2015*|highway:idm*) ;;
+  *) echo "run_scenario.sh: --lkv must be sdp, idm, human or a peer (sumo:lc2013, sumo:sl2015, highway:idm), got '$LKV'" >&2; exit 64 ;; esac
+case "$LCV" in sdp|gt|human|sumo:lc2013*|sumo:sl2015*|highway:mobil*) ;;
+  *) echo "run_scenario.sh: --lcv must be sdp, gt, human or a peer (sumo:lc2013, sumo:sl2015, highway:mobil), got '$LCV'" >&2; exit 64 ;; esac
+for peer in "$LKV" "$LCV"; do  # a peer's parameters reach the node as one ROS parameter string
+  [[ "$peer" != *[\'\"\ ]* ]] || { echo "run_scenario.sh: a driver name must not contain quotes or spaces, got '$peer'" >&2; exit 64; }
+done
 case "$BACKGROUND" in log|idm) ;; *) echo "run_scenario.sh: --background must be log or idm, got '$BACKGROUND'" >&2; exit 64 ;; esac
 if [ -z "$SCENE" ] && { [ "$BACKGROUND" != log ] || [ "$SAFE_DISTANCE" != true ]; }; then
   echo "run_scenario.sh: --background and --no-safe-distance are options of --scene" >&2; exit 64
@@ -345,7 +352,11 @@ for role in lkv lcv; do
     continue
   fi
   mapfile -t dargs < <(driver_args "$role" "$kind" "$policy")
-  start "$role-${kind}_driver" "${kind}_driver" "${dargs[@]}"
+  if [[ "$kind" == *:* ]]; then  # a peer: one node for all of them, the model a parameter
+    start "$role-peer_driver" peer_driver "${dargs[@]}" -p "model:=$kind"
+  else
+    start "$role-${kind}_driver" "${kind}_driver" "${dargs[@]}"
+  fi
 done
 
 # wait for the run to end: the supervisor (or, with --only, every node started here) exits

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from . import metrics
+from . import metrics, peers
 from .drivers import Command, Driver, Observation
 from .tracker import Tracker, TrackerSpec
 from .vehicle import VehicleState, make_vehicle
@@ -241,6 +241,7 @@ class Simulation:
         self.cmd = {"lkv": Command(0.0), "lcv": Command(0.0)}
         for d in self.drivers.values():
             d.reset()
+        peers.pair(lkv, lcv)
         self.k = 0
         self.trace = Trace(cfg)
 

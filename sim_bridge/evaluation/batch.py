@@ -2,7 +2,9 @@
 
 Every pair and condition runs the same seeds.  Drivers are named ``sdp`` (optionally ``sdp:aggressive``
 or ``sdp:conservative``, ``sdp:/path/policy.npz`` or a zoo selector ``sdp:ZOO@alpha_agg=0.01``),
-``idm`` (LKV), ``gt`` (LCV) and ``scripted:conservative|aggressive|constant``.  Runs are spread over
+``idm`` (LKV), ``gt`` (LCV), ``scripted:conservative|aggressive|constant`` and the peers run by their own
+libraries, ``sumo:lc2013``, ``sumo:sl2015`` (either role), ``highway:idm`` (LKV), ``highway:mobil`` (LCV), each with
+``@key=value`` parameters (:mod:`sim_bridge.core.peers`).  Runs are spread over
 worker processes or a Dask cluster (:mod:`policy_tools.execution`).
 """
 from __future__ import annotations
@@ -20,10 +22,11 @@ from policy_tools.execution import executor
 
 from ..core import metrics
 from ..core.drivers import GtDriver, IdmDriver, ScriptedDriver, SdpDriver
+from ..core.peers import PEERS, is_peer, make_peer
 from ..core.scenario import ScenarioConfig, Simulation, initial_conditions, summarize
 
-LKV_CHOICES = ("idm", "sdp", "scripted")
-LCV_CHOICES = ("gt", "sdp", "scripted")
+LKV_CHOICES = ("idm", "sdp", "scripted", *(p for p, roles in PEERS.items() if "lkv" in roles))
+LCV_CHOICES = ("gt", "sdp", "scripted", *(p for p, roles in PEERS.items() if "lcv" in roles))
 #: memory a run's result takes until the tables are made (measured: 4.6 KiB kept, 5.2 KiB at the peak)
 RUN_BYTES = 8 * 1024
 
@@ -44,8 +47,10 @@ def _policy(role: str, spec: str):
     return load_policy(resolve_policy(role, spec))
 
 
-def make_driver(role: str, name: str, lookup: str = "linear"):
-    """A driver from its name (see the module docstring)."""
+def make_driver(role: str, name: str, lookup: str = "linear", decision_dt: float = ScenarioConfig.decision_dt):
+    """A driver from its name (see the module docstring); ``decision_dt`` is the period a peer's library steps."""
+    if is_peer(name):
+        return make_peer(role, name, decision_dt)
     kind, _, arg = name.partition(":")
     if kind == "sdp":
         pol = _policy(role, arg)
@@ -57,11 +62,13 @@ def make_driver(role: str, name: str, lookup: str = "linear"):
         return GtDriver(role=role)
     if kind == "scripted":
         return ScriptedDriver.profile(role, arg or "constant")
-    raise ValueError(f"unknown decision-maker {name!r} for the {role.upper()} (choose sdp, idm, gt or scripted)")
+    raise ValueError(f"unknown decision-maker {name!r} for the {role.upper()} (choose sdp, idm, gt, scripted or "
+                     f"a peer: {', '.join(PEERS)})")
 
 
 def run_one(lkv: str, lcv: str, seed: int, cfg: ScenarioConfig, keep_trace: bool = False) -> dict[str, Any]:
-    sim = Simulation(make_driver("lkv", lkv), make_driver("lcv", lcv), initial_conditions(seed, cfg.condition), cfg, seed)
+    sim = Simulation(make_driver("lkv", lkv, decision_dt=cfg.decision_dt), make_driver("lcv", lcv, decision_dt=cfg.decision_dt),
+                     initial_conditions(seed, cfg.condition), cfg, seed)
     sim.run()
     out = summarize(sim.trace, {"seed": seed, "models": {"lkv": lkv, "lcv": lcv},
                                 "initial": vars(sim.ic)})
@@ -100,7 +107,8 @@ def run_batch(pairs: Iterable[tuple[str, str]], conditions: Iterable[str], runs:
     drivers = {}
     for lkv, lcv in pairs:  # resolve (and solve, if needed) the policies once, before any worker starts
         drivers[lkv, lcv] = (resolve("lkv", lkv), resolve("lcv", lcv))
-        make_driver("lkv", drivers[lkv, lcv][0]), make_driver("lcv", drivers[lkv, lcv][1])
+        make_driver("lkv", drivers[lkv, lcv][0], decision_dt=cfg.decision_dt)  # a bad name or a missing library fails here
+        make_driver("lcv", drivers[lkv, lcv][1], decision_dt=cfg.decision_dt)
     out: dict[tuple[str, str, str], list[dict[str, Any]]] = {(a, b, c): [] for a, b in pairs for c in conditions}
     bar = tqdm(total=len(pairs) * len(conditions) * runs, desc="evaluate", unit="run", disable=not progress)
     with executor(scheduler, workers) as ex:

@@ -9,6 +9,8 @@ vehicle is interpolated linearly between its samples.  Models:
 
 * ``constant``: constant velocity (the null model); as the LCV it keeps the human's lateral path;
 * ``idm`` (LKV) and ``gt`` (LCV): the project's baselines;
+* the peers ``sumo:lc2013``, ``sumo:sl2015``, ``highway:idm`` (LKV), ``highway:mobil`` (LCV), run by their
+  libraries (:mod:`sim_bridge.core.peers`);
 * ``sdp[:character]``: the SDP policy; with ``folds`` the policy of each fold is solved against a TPM
   built from the other folds only, so no interaction is scored by a policy whose opponent model saw
   it; ``sdp:FILE.npz`` uses that policy as it is.
@@ -30,6 +32,7 @@ import numpy as np
 
 from ..core import metrics
 from ..core.drivers import Command, GtDriver, IdmDriver, Observation, SdpDriver
+from ..core.peers import PEERS, is_peer, make_peer
 from ..core.vehicle import PointMass, VehicleState
 
 SIM_DT = 0.05
@@ -145,6 +148,10 @@ DriverFor = Callable[[int], Any]
 
 
 def baseline(role: str, name: str) -> DriverFor:
+    """A driver that is not an SDP policy: constant velocity, the IDM (LKV), GT (LCV) or a peer."""
+    if is_peer(name):
+        make_peer(role, name, DECISION_DT)  # a bad name or a missing library fails now
+        return lambda fold: make_peer(role, name, DECISION_DT)
     if name == "constant":
         return lambda fold: ConstantVelocity(role)
     if name == "idm" and role == "lkv":
@@ -152,7 +159,8 @@ def baseline(role: str, name: str) -> DriverFor:
     if name == "gt" and role == "lcv":
         return lambda fold: GtDriver(role="lcv")
     raise ValueError(f"--driver {name}: not a model of the {role.upper()} "
-                     f"(choose constant, {'idm' if role == 'lkv' else 'gt'} or sdp[:character|:FILE])")
+                     f"(choose constant, {'idm' if role == 'lkv' else 'gt'}, sdp[:character|:FILE] or a peer: "
+                     f"{', '.join(p for p, roles in PEERS.items() if role in roles)})")
 
 
 def sdp(role: str, policies: dict[int, Any]) -> DriverFor:

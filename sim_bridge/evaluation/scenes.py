@@ -21,7 +21,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..core import metrics
+from ..core import metrics, peers
 from ..core.drivers import Command, Observation
 from ..core.scene_run import (
     ROLES,
@@ -76,6 +76,7 @@ def run_scene(scene, lkv_driver, lcv_driver, cfg: SceneConfig = SceneConfig()) -
     others: dict[str, dict[str, list[float]]] = {}
     for d in drivers.values():
         d.reset()
+    peers.pair(drivers["lkv"], drivers["lcv"])
     cmd = {r: Command(0.0) for r in ROLES}
     judge = Judge(cfg, edges=scene.road_edges)
     for k in range(n + 1):

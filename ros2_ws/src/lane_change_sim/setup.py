@@ -14,6 +14,7 @@ EXECUTABLES = {
     "sdp_driver": "drivers:sdp_main",
     "idm_driver": "drivers:idm_main",
     "gt_driver": "drivers:gt_main",
+    "peer_driver": "drivers:peer_main",
     "scenario_supervisor": "scenario_supervisor",
     "mcap_recorder": "mcap_recorder",
     "bag_player": "bag_player",

@@ -1,4 +1,4 @@
-"""sdp_driver, idm_driver, gt_driver: a decision-maker of the simulation core as a node.
+"""sdp_driver, idm_driver, gt_driver, peer_driver: a decision-maker of the simulation core as a node.
 
 Each subscribes to both vehicles' odometry and, for every step k once both states at t_k are in,
 publishes ``cmd`` (geometry_msgs/AccelStamped, a_X and a_Y in the road frame) stamped t_k: a new
@@ -219,6 +219,27 @@ class GtDriverNode(DriverNode):
         return GtDriver(replace(p, **vals))
 
 
+class PeerDriverNode(DriverNode):
+    """A peer run by its own library (``model``: sumo:lc2013, sumo:sl2015, highway:idm, highway:mobil, with
+    @key=value parameters).  Each node runs its own library world, where the opponent is a vehicle put at its
+    perceived state every step: two SUMO drivers over DDS do not see each other's blinker, as they do in the
+    batch core's shared world (mixed pairs are the same in both)."""
+
+    kind = "peer"
+
+    def make_driver(self):
+        from sim_bridge.core.peers import PeerUnavailable, make_peer
+
+        model = declare(self, "model", "sumo:lc2013", "the peer: sumo:lc2013, sumo:sl2015 (either role), highway:idm "
+                                                      "(LKV), highway:mobil (LCV), with @key=value parameters")
+        try:
+            driver = make_peer(self.role, model, self.decision_dt)
+        except (ValueError, PeerUnavailable) as exc:
+            raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'model': {exc}") from None
+        self.info.update(model=model)
+        return driver
+
+
 def sdp_main(argv: list[str] | None = None) -> int:
     return run(SdpDriverNode, argv)
 
@@ -230,3 +251,6 @@ def idm_main(argv: list[str] | None = None) -> int:
 def gt_main(argv: list[str] | None = None) -> int:
     return run(GtDriverNode, argv)
 
+
+def peer_main(argv: list[str] | None = None) -> int:
+    return run(PeerDriverNode, argv)
