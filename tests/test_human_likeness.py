@@ -3,6 +3,7 @@ replay against recorded drivers, and the evaluation's human-likeness columns."""
 from __future__ import annotations
 
 import csv
+import importlib.util
 import json
 
 import numpy as np
@@ -113,11 +114,13 @@ def test_replay_on_real_interactions(data_dir, tmp_path):
     from lane_change_cli.main import main
 
     out = tmp_path / "rep"
-    assert main(["replay", "--role", "lkv", "--driver", "constant,idm", "--folds", "3", "--out", str(out)]) == 0
+    drivers = "constant,idm" + (",highway:idm" if importlib.util.find_spec("highway_env") else "")  # a peer: if installed
+    assert main(["replay", "--role", "lkv", "--driver", drivers, "--folds", "3", "--out", str(out)]) == 0
     rows = (out / "replay.csv").read_text().splitlines()
-    assert len(rows) == 1 + 2 * 30  # 30 unique interactions, two models
+    assert len(rows) == 1 + len(drivers.split(",")) * 30  # 30 unique interactions, per model
     text = (out / "summary.md").read_text()
     assert "| constant |" in text and "| idm |" in text and (out / "replay.png").stat().st_size > 10_000
+    assert "highway" not in drivers or "| highway:idm |" in text
     # the replay's human values are the shipped reference's
     ref = json.loads(HUMAN_REFERENCE.read_text())
     with open(out / "replay.csv") as fh:

@@ -28,8 +28,14 @@ from ros_helpers import (  # noqa: E402
     run_script,
 )
 
-@pytest.mark.parametrize("lkv,lcv,seed", [("sdp", "sdp", 7), ("idm", "gt", 3)])
+@pytest.mark.parametrize("lkv,lcv,seed", [("sdp", "sdp", 7), ("idm", "gt", 3),
+                                          pytest.param("highway:idm", "sumo:lc2013", 3, id="peers")])
 def test_networked_run_matches_the_core_step_for_step(tmp_path, lkv, lcv, seed):
+    """Each pair's nodes over DDS equal the batch core's run; the peers (peer_driver: HighwayEnv's IDM against a
+    SUMO lane changer, each library in its own node) too."""
+    if ":" in lkv:
+        pytest.importorskip("libsumo", reason="the peers need libsumo and highway-env: pip install -e '.[peers]'")
+        pytest.importorskip("highway_env", reason="the peers need libsumo and highway-env: pip install -e '.[peers]'")
     from sim_bridge.core.scenario import ScenarioConfig
     from sim_bridge.evaluation.batch import run_one
 

@@ -3,6 +3,7 @@ reactive traffic, the safe-distance bound worked by hand, at-fault collisions, a
 from __future__ import annotations
 
 import csv
+import importlib.util
 import io
 import math
 from contextlib import redirect_stdout
@@ -162,12 +163,14 @@ def test_evaluate_scenes_scores_against_the_people(data_dir, tmp_path):
 
     files = [str(data_dir / "commonroad_ngsim" / f) for f in ("USA_US101-22_1_T-1.xml", "USA_US101-3_1_T-1.xml")]
     out = tmp_path / "ev"
-    _cli("evaluate", "--scenes", "--commonroad", *files, "--pairs", "idm/gt,constant/constant", "--folds", "2",
+    peers = importlib.util.find_spec("libsumo") and importlib.util.find_spec("highway_env")
+    pairs = "idm/gt,constant/constant" + (",sumo:lc2013/highway:mobil" if peers else "")  # a peer pair: if installed
+    _cli("evaluate", "--scenes", "--commonroad", *files, "--pairs", pairs, "--folds", "2",
          "--keep-traces", "--no-figures", "--out", str(out))
     rows = list(csv.DictReader(open(out / "scenes.csv")))
     assert list(rows[0]) == list(sc.COLUMNS)
     scenes = sorted({r["scene"] for r in rows})
-    assert len(rows) == 2 * len(scenes) == 2 * 7
+    assert len(rows) == len(pairs.split(",")) * len(scenes) and len(scenes) == 7
     ref = {r["interaction"].rsplit("/", 1)[-1]: r for r in json.loads(HUMAN_REFERENCE.read_text())["interactions"]}
     for r in rows:
         h = ref[r["scene"].rsplit("/", 1)[-1]]
@@ -176,6 +179,7 @@ def test_evaluate_scenes_scores_against_the_people(data_dir, tmp_path):
         assert r["at_fault"] in ("True", "False") and r["end_reason"] in ("end", "collision", "off_road")
     text = (out / "scenes.md").read_text()
     assert "| idm/gt |" in text and "| constant/constant |" in text
+    assert not peers or "| sumo:lc2013/highway:mobil |" in text
     # the constant LCV keeps the human's lateral path: its trace's y is the recorded y over the window
     trace = list(csv.DictReader(open(out / "traces" / "constant-constant" / "0.csv")))
     assert list(trace[0]) == list(sc.TRACE_COLUMNS)

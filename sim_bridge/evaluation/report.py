@@ -188,6 +188,8 @@ CHARACTER_METRICS = (("collision_rate", "collision rate [%]", 100.0), ("lkv_mean
 
 
 def _char_label(name: str) -> str:
+    if not name.startswith("sdp"):  # a peer is its own character: its name and parameters
+        return name
     arg = name.partition(":")[2]
     return arg.partition("@")[2] or Path(arg).stem if arg else "neutral"
 
@@ -219,7 +221,7 @@ def write_characters(rows: list[dict[str, Any]], lkv: list[str], lcv: list[str],
             ax.set_ylabel("LKV character")
             ax.set_title(title, fontsize=9)
             fig.colorbar(im, ax=ax, shrink=0.8)
-        fig.suptitle(f"SDP LKV character x SDP LCV character ({cond}, {rows[0]['runs']} runs each)")
+        fig.suptitle(f"LKV character x LCV character ({cond}, {rows[0]['runs']} runs each)")
         fig.tight_layout()
         fig.savefig(out / ("characters.png" if cond == "nominal" else f"characters_{cond}.png"), dpi=100)
         plt.close(fig)

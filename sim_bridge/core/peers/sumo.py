@@ -38,6 +38,7 @@ MODELS = {"lc2013": "LC2013", "sl2015": "SL2015"}
 ROAD_LENGTH = 100_000.0  # m: longer than any run
 X_OFFSET = 1000.0  # m of road behind the vehicles' start
 PIP = "libsumo"
+LATERAL_TAU = 0.5  # s: how fast our vehicle closes a gap to SUMO's lateral position
 
 
 def _traci():
@@ -91,7 +92,7 @@ class SumoWorld:
         self.ts = self.first.ts
         self.started = False
         self.t: float | None = None
-        self.pre: dict[str, tuple[float, float, float]] = {}  # (x, speed, lateral speed) before the step
+        self.pre: dict[str, tuple[float, float, float]] = {}  # (x, y, speed) before the step
         self.post: dict[str, tuple[float, float]] = {}  # (speed, lateral speed) after it
         self.lanes: Lanes | None = None
 
@@ -111,8 +112,7 @@ class SumoWorld:
             if other not in self.natives:
                 self._place(other, obs.other)
                 ts.vehicle.setSpeed(other, max(obs.other.vx, 0.0))  # drives on at its speed within the step
-            self.pre = {r: (ts.vehicle.getLanePosition(r) - self.x0, ts.vehicle.getSpeed(r),
-                            ts.vehicle.getLateralSpeed(r)) for r in self.natives}
+            self.pre = {r: (*self.position(r), ts.vehicle.getSpeed(r)) for r in self.natives}
             ts.simulationStep()
             self.post = {r: (ts.vehicle.getSpeed(r), ts.vehicle.getLateralSpeed(r)) for r in self.natives}
             self.t = obs.t
@@ -126,7 +126,10 @@ class SumoWorld:
                 ts.vehicle.moveTo(role, ts.vehicle.getLaneID(role), ts.vehicle.getLanePosition(role) + shift)
                 d = drv.reported[-1]
                 drv.reported[-1] = (d[0], d[1] + shift, *d[2:])
-        return command(obs, *self.post[role], drv.dt)
+        speed, lateral = self.post[role]
+        # across: SUMO's lateral speed, plus closing the gap to SUMO's lateral position in LATERAL_TAU (SUMO puts a
+        # non-sublane vehicle back on its lane's centre at the end of a change: a scene's LCV starts off it)
+        return command(obs, speed, lateral + (self.pre[role][1] - obs.ego.y) / LATERAL_TAU, drv.dt)
 
     def position(self, role: str) -> tuple[float, float]:
         """SUMO's (x, y) of a vehicle in this simulator's frame."""
@@ -181,15 +184,18 @@ class SumoWorld:
                 raise ValueError(f"SUMO refused the drivers {sorted({n.name for n in self.natives.values()})}: "
                                  f"{exc}") from None
         SumoWorld._open = self
-        for r, s in states.items():
+        for i, (r, s) in enumerate(states.items()):  # inserted far apart (SUMO checks the gaps), then moved
             lane = self.lanes.index(s.y)
             ts.vehicle.add(r, "road", typeID=r if r in self.natives else "opponent", depart="now",
-                           departLane=str(lane), departPos=repr(s.x + self.x0), departSpeed=repr(max(s.vx, 0.0)))
+                           departLane=str(lane), departPos=repr(X_OFFSET + 2000.0 * (i + 1)),
+                           departSpeed=repr(max(s.vx, 0.0)))
         ts.simulationStep()  # insertion
         missing = set(states) - set(ts.vehicle.getIDList())
         if missing:
             raise RuntimeError(f"SUMO did not insert {sorted(missing)} at the run's start {states}")
         for r, s in states.items():
+            ts.vehicle.moveTo(r, f"road_{self.lanes.index(s.y)}", s.x + self.x0)
+            ts.vehicle.setPreviousSpeed(r, max(s.vx, 0.0))
             if r in self.natives:
                 ts.vehicle.setLateralLanePosition(r, s.y - self.lanes.centre(self.lanes.index(s.y)))
                 ts.vehicle.setMaxSpeed(r, max(s.vx, 0.1))  # until its own decision names its target speed
