@@ -142,6 +142,12 @@ def test_peer_names_parameters_and_roles():
         make_driver("lcv", "highway:idm")
 
 
+def test_two_sumo_drivers_that_cannot_share_a_world_are_refused_before_any_run(tmp_path, capsys):
+    """libsumo runs one simulation per process, with one lane-change model: LC2013 against SL2015 cannot be one run."""
+    assert main(["evaluate", "--pairs", "sumo:lc2013/sumo:sl2015", "--runs", "1", "--out", str(tmp_path / "x")]) == 2
+    assert "cannot share one SUMO world" in capsys.readouterr().err and not (tmp_path / "x").exists()
+
+
 @pytest.mark.parametrize("module,package,role,name", [("libsumo", "libsumo", "lcv", "sumo:lc2013"),
                                                       ("highway_env.vehicle.behavior", "highway-env", "lkv", "highway:idm")])
 def test_a_missing_library_is_one_line_naming_the_pip_package(monkeypatch, tmp_path, capsys, module, package, role, name):

@@ -22,7 +22,7 @@ from policy_tools.execution import executor
 
 from ..core import metrics
 from ..core.drivers import GtDriver, IdmDriver, ScriptedDriver, SdpDriver
-from ..core.peers import PEERS, is_peer, make_peer
+from ..core.peers import PEERS, is_peer, make_peer, pair
 from ..core.scenario import ScenarioConfig, Simulation, initial_conditions, summarize
 
 LKV_CHOICES = ("idm", "sdp", "scripted", *(p for p, roles in PEERS.items() if "lkv" in roles))
@@ -107,8 +107,9 @@ def run_batch(pairs: Iterable[tuple[str, str]], conditions: Iterable[str], runs:
     drivers = {}
     for lkv, lcv in pairs:  # resolve (and solve, if needed) the policies once, before any worker starts
         drivers[lkv, lcv] = (resolve("lkv", lkv), resolve("lcv", lcv))
-        make_driver("lkv", drivers[lkv, lcv][0], decision_dt=cfg.decision_dt)  # a bad name or a missing library fails here
-        make_driver("lcv", drivers[lkv, lcv][1], decision_dt=cfg.decision_dt)
+        # a bad name, a missing library or two SUMO drivers that cannot share a world fail here, not in a worker
+        pair(make_driver("lkv", drivers[lkv, lcv][0], decision_dt=cfg.decision_dt),
+             make_driver("lcv", drivers[lkv, lcv][1], decision_dt=cfg.decision_dt))
     out: dict[tuple[str, str, str], list[dict[str, Any]]] = {(a, b, c): [] for a, b in pairs for c in conditions}
     bar = tqdm(total=len(pairs) * len(conditions) * runs, desc="evaluate", unit="run", disable=not progress)
     with executor(scheduler, workers) as ex:

@@ -10,8 +10,9 @@ Driver names (parameters as ``@key=value`` suffixes, e.g. ``sumo:lc2013@tau=1.2@
 How a peer drives here: at every decision the library's world is put in this simulator's state (its own
 vehicle and the opponent, as the peer perceives it), the library steps its vehicle over one decision period
 with its own models, and the command is the velocity change the library made over that period.  The point-mass
-vehicle then reaches the library's velocity exactly at every decision (a test holds SUMO's reported speed and
-lane to the trace); positions are put back to this simulator's at each decision.
+vehicle then reaches the library's speed exactly at every decision (a test holds SUMO's reported speed and
+lane to the trace); the library's positions are put back to this simulator's at each decision (SUMO's lateral
+one is followed instead: its lane change owns it).
 """
 from __future__ import annotations
 
@@ -52,8 +53,9 @@ def pair(lkv, lcv) -> None:
 
     if isinstance(lkv, SumoDriver) and isinstance(lcv, SumoDriver):
         if lkv.world_key() != lcv.world_key():
-            raise ValueError(f"{lkv.name} and {lcv.name} cannot share one SUMO world (its lane-change model and "
-                             "options are per simulation): give both the same model and world options")
+            raise ValueError(f"{lkv.name} and {lcv.name} cannot share one SUMO world (its lane-change model, step and "
+                             "world options are per simulation, and libsumo runs one per process): give both the "
+                             "same model and world options")
         SumoWorld.shared(lkv, lcv)
 
 
