@@ -24,7 +24,9 @@ TOOLS = Path(sys.executable).parent / "policy-tools"
     (["--only", ","], "--only takes core, lkv, lcv (comma-separated) or all, got ','"),
     (["--lkv", "idm", "--lkv-policy", "aggressive"], "--lkv-policy is for an SDP LKV, but --lkv is idm"),
     (["--lcv", "gt", "--lcv-policy", "x.npz"], "--lcv-policy is for an SDP LCV, but --lcv is gt"),
-    (["--lkv", "gt"], "--lkv must be sdp, idm or human, got 'gt'"),
+    (["--lkv", "gt"], "--lkv must be sdp, idm, human or a peer (sumo:lc2013, sumo:sl2015, highway:idm), got 'gt'"),
+    (["--lcv", "highway:idm"], "--lcv must be sdp, gt, human or a peer (sumo:lc2013, sumo:sl2015, highway:mobil), got 'highway:idm'"),
+    (["--lcv", "sumo:lc2013@tau=1 2"], "a driver name must not contain quotes or spaces"),
     (["--human-vehicle-model", "tank"], "--human-vehicle-model must be point_mass, ks or st, got 'tank'"),
     (["--frobnicate"], "unknown option --frobnicate"),
 ])
