@@ -159,3 +159,15 @@ def test_a_missing_library_is_one_line_naming_the_pip_package(monkeypatch, tmp_p
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and f"pip install {package}" in err
     assert not (tmp_path / "x").exists()
+
+
+def test_a_peer_is_a_character_of_its_own():
+    """The character study takes peers, with their parameters, beside the SDP characters (not as sdp:...)."""
+    import argparse
+
+    from lane_change_cli.evaluation import _character_pairs
+
+    a = argparse.Namespace(lkv_characters="neutral,sumo:lc2013@lcCooperative=0", lcv_characters="aggressive,highway:mobil")
+    pairs, lkv, lcv = _character_pairs(a)
+    assert lkv == ["sdp", "sumo:lc2013@lcCooperative=0"] and lcv == ["sdp:aggressive", "highway:mobil"]
+    assert len(pairs) == 4 and ("sumo:lc2013@lcCooperative=0", "highway:mobil") in pairs
