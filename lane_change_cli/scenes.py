@@ -98,7 +98,7 @@ def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
                    help="--scenes: no safe-distance bound on the models' longitudinal commands (on by default)")
 
 
-def _drivers(pairs, col, fold, folds: int, progress: bool):
+def _drivers(pairs, col, fold, folds: int, progress: bool, decision_dt: float):
     """A driver factory (fold -> driver) per role and name, and a note on the SDP policies used."""
     from policy_tools import load_policy
     from policy_tools.data.interactions import tpm_samples
@@ -120,7 +120,7 @@ def _drivers(pairs, col, fold, folds: int, progress: bool):
             if kind == "constant":
                 made[role, name] = lambda f, role=role: rp.ConstantVelocity(role)
             elif kind != "sdp":
-                made[role, name] = lambda f, role=role, name=name: make_driver(role, name)
+                made[role, name] = lambda f, role=role, name=name: make_driver(role, name, decision_dt=decision_dt)
             elif arg.endswith(".npz"):
                 made[role, name] = rp.sdp(role, {-1: load_policy(arg)})
                 notes.append(f"{role.upper()} {name}: the policy file as given (not held out)")
@@ -147,7 +147,7 @@ def run_scene_evaluation(a: argparse.Namespace, pairs) -> int:
         raise ValueError("--scenes: the sources hold no lane change with a target-lane follower (see policy-tools scenes "
                          "--why-dropped)")
     fold = assign_folds(col.groups, a.folds)
-    factories, notes = _drivers(pairs, col, fold, a.folds, progress=True)
+    factories, notes = _drivers(pairs, col, fold, a.folds, progress=True, decision_dt=a.decision_dt)
     cfg = sc.SceneConfig(dt=a.dt, decision_dt=a.decision_dt, background=a.background,
                          safe_distance=not a.no_safe_distance)
     out.mkdir(parents=True, exist_ok=True)

@@ -211,7 +211,7 @@ def test_scenes_from_files_the_shipped_tpms_never_saw_use_the_shipped_policies()
 
     unseen = SimpleNamespace(records=[{"file": "new.xml", "sha256": "0" * 64, "interactions": 2, "duplicates": 0}],
                              interactions=[])
-    factories, notes = _drivers([("sdp", "gt")], unseen, np.zeros(0, int), 5, progress=False)
+    factories, notes = _drivers([("sdp", "gt")], unseen, np.zeros(0, int), 5, progress=False, decision_dt=0.1)
     assert notes == ["LKV sdp: the shipped policy (the shipped TPMs saw none of these files)"]
     driver = factories["sdp", "gt"][0](3)
     assert driver.policy.meta["tpm_digest"]  # a solved policy, the default one
