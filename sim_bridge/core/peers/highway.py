@@ -4,9 +4,9 @@ Each driver has a HighwayEnv ``Road`` of two ``StraightLane``s of the run's widt
 right: ours mirrored), its vehicle an ``IDMVehicle`` (lane changes off for the LKV; MOBIL on for the LCV, with a
 route into the target lane: MOBIL's route rule, change when safe for itself and its new follower) and the
 opponent an IDMVehicle of the same parameters that never acts (HighwayEnv's own traffic is IDMVehicles: MOBIL
-predicts a new follower's braking from the follower's target speed, taken as its perceived speed).  Every decision puts both at our states (the opponent as perceived),
-calls the vehicle's ``act()`` (its IDM, MOBIL and steering controller) and ``step(decision_dt)`` (its kinematic
-bicycle), and returns the velocity change.  Our footprint (4.5 x 1.8 m) and HighwayEnv's jam distance for it
+predicts a new follower's braking from the follower's target speed, taken as its perceived speed).  Every
+decision puts both at our states (the opponent as perceived), calls the vehicle's ``act()`` (its IDM, MOBIL and
+steering controller) and ``step(decision_dt)`` (its kinematic bicycle), and returns the velocity change.  Our footprint (4.5 x 1.8 m) and HighwayEnv's jam distance for it
 (its DISTANCE_WANTED = 5 m + length); every other parameter is HighwayEnv's default unless named, by its class
 attribute name: ``highway:mobil@POLITENESS=0.5@TIME_WANTED=1.0``.
 """
