@@ -77,6 +77,17 @@ def test_a_sumo_lane_keeper_brakes_for_its_sumo_neighbours_blinker_at_sumos_dece
     assert sim.trace.arrays("lkv")["ax"].min() == pytest.approx(-3.0, abs=1e-9)
 
 
+def test_sumo_car_following_worked_by_hand():
+    """SUMO's own car following on a free road below the desired speed (10 of 14 m/s), its default accel 2.6 m/s^2:
+    IDM (the default) a = 2.6 [1 - (10/14)^4] = 1.9232 m/s^2, Krauss without dawdling the full 2.6 m/s^2."""
+    me, far = VehicleState(0.0, 0.0, 10.0), VehicleState(-60.0, 3.5, 10.0)
+    for name, a in (("sumo:lc2013", 2.6 * (1 - (10 / 14) ** 4)), ("sumo:lc2013@carFollowModel=Krauss@sigma=0", 2.6),
+                    ("sumo:sl2015@carFollowModel=Krauss@sigma=0", 2.6)):
+        drv = make_peer("lkv", name, 0.1)
+        drv.reset()
+        assert drv.decide(Observation(0.0, me, far, 14.0, 3.5, 0.0)).ax == pytest.approx(a, abs=1e-9), name
+
+
 def test_highway_env_idm_worked_by_hand():
     """HighwayEnv's IDMVehicle behind a slower car in its lane: a = 3 [1 - (v/v0)^4 - (d*/d)^2] with its defaults
     (comfort acc 3, comfort dec 5, time gap 1.5 s, jam distance 5 m + our 4.5 m length, centre distance d)."""
