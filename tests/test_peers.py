@@ -143,7 +143,7 @@ def test_peer_names_parameters_and_roles():
     with pytest.raises(Exception, match="not LKV/LCV"):
         parse_pairs("highway:mobil/sdp")  # MOBIL is HighwayEnv's lane changer
     for name, message in (("sumo:lc2013@taus=1", "unknown SUMO parameter 'taus'"),
-                          ("sumo:lc2013@tau=fast", "tau='fast' is not a finite number"),
+                          ("sumo:lc2013@tau=fast", "tau is 'fast': expected a finite number"),
                           ("sumo:lc2013@duration=0", "instantaneous lane change"),
                           ("highway:mobil@politeness=1", "unknown HighwayEnv IDMVehicle parameter 'politeness'"),
                           ("sumo:lc2013@tau", "not key=value")):

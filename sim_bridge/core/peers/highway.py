@@ -16,9 +16,11 @@ import math
 
 import numpy as np
 
+from policy_tools.values import number
+
 from ..drivers import Command, Observation
 from ..vehicle import LENGTH, WIDTH
-from .params import Lanes, command, library, number
+from .params import Lanes, command, library
 
 PIP = "highway-env"
 
@@ -36,7 +38,7 @@ class HighwayDriver:
             if key not in known:
                 raise ValueError(f"driver {name!r}: unknown HighwayEnv IDMVehicle parameter {key!r} "
                                  f"(one of {', '.join(known)})")
-            self.attrs[key] = number(name, key, value)
+            self.attrs[key] = number(value, key, where=f"driver {name!r}")
         self.reset()
 
     def reset(self) -> None:

@@ -28,17 +28,6 @@ def parse_params(name: str) -> tuple[str, dict[str, str]]:
     return base.lower(), params
 
 
-def number(name: str, key: str, value: str) -> float:
-    """A parameter's value as a finite number, or an error naming the driver, the key and the value."""
-    try:
-        x = float(value)
-    except ValueError:
-        x = math.nan
-    if not math.isfinite(x):
-        raise ValueError(f"driver {name!r}: parameter {key}={value!r} is not a finite number")
-    return x
-
-
 def library(module: str, package: str, driver: str) -> ModuleType:
     """Import a peer's library, or one line naming the pip package to install."""
     try:

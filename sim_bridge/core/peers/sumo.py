@@ -22,9 +22,11 @@ from pathlib import Path
 from typing import ClassVar
 from xml.sax.saxutils import quoteattr
 
+from policy_tools.values import number
+
 from ..drivers import Command, Observation
 from ..vehicle import LENGTH, WIDTH
-from .params import Lanes, command, library, number
+from .params import Lanes, command, library
 
 #: vType attributes a driver may set (SUMO's names; numbers except the three string-valued ones)
 VTYPE_KEYS = ("accel", "decel", "emergencyDecel", "apparentDecel", "tau", "minGap", "sigma", "delta", "stepping",
@@ -56,9 +58,9 @@ class SumoDriver:
         self.options: dict[str, float] = {"duration": 3.0, "lateralResolution": 0.8}
         for key, value in params.items():
             if key in WORLD_KEYS:
-                self.options[key] = number(name, key, value)
+                self.options[key] = number(value, key, where=f"driver {name!r}")
             elif key in VTYPE_KEYS:
-                self.vtype[key] = value if key in TEXT_KEYS else repr(number(name, key, value))
+                self.vtype[key] = value if key in TEXT_KEYS else repr(number(value, key, where=f"driver {name!r}"))
             else:
                 raise ValueError(f"driver {name!r}: unknown SUMO parameter {key!r} (vType attributes: "
                                  f"{', '.join(VTYPE_KEYS)}; world options: {', '.join(WORLD_KEYS)})")

@@ -41,7 +41,7 @@ class JoyPublisher(Node):
         try:
             import pygame
         except ImportError:
-            raise StartupError("joy_publisher needs pygame (pip install pygame)") from None
+            raise StartupError("joy_publisher needs pygame (pip install pygame-ce, or pygame)") from None
         self.pg = pygame
         pygame.display.init()
         pygame.joystick.init()
