@@ -3,6 +3,7 @@ completes a lane change against the SDP LKV (then replayed and used as driving d
 teleop_joystick fed Joy messages like a gamepad's (dead-zone, dead-man button, fallback)."""
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -22,8 +23,12 @@ W = 3.5
 
 
 class Tmux:
+    opened = itertools.count()
+
     def __init__(self, env: dict[str, str], cmd: str) -> None:
-        self.sock = f"lcs-test-{os.getpid()}"
+        # a socket of its own: a new session on the socket of a server that kill-server is still taking down dies
+        # with it (seen: the second session of a test never ran its command)
+        self.sock = f"lcs-test-{os.getpid()}-{next(Tmux.opened)}"
         self.env = env
         self.tmux("new-session", "-d", "-s", "drive", "-x", "110", "-y", "24", cmd)
 
