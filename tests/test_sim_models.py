@@ -15,7 +15,9 @@ from sim_bridge.core.drivers import (
     IdmParams,
     Observation,
     ScriptedDriver,
+    follower_payoff,
     gt_payoff,
+    stackelberg,
     idm_acceleration,
     relative_state,
 )
@@ -48,6 +50,27 @@ def test_gt_payoff_by_hand():
     expected = math.exp(-0.1) * (0.5 * u_safety + 0.5 * u_space + 1) - 1
     assert float(gt_payoff(1.0, 0.0, lcv, lkv, 3.0, 0.0, GtParams())) == pytest.approx(expected, abs=1e-5)
     assert expected == pytest.approx(0.18880, abs=1e-4)
+
+
+@pytest.mark.parametrize("lcv, lkv, t_lc, a_prev", [
+    (VehicleState(10.0, 3.5, 12.0), VehicleState(0.0, 0.0, 10.0), 3.0, 0.0),
+    (VehicleState(-3.0, 2.1, 9.0), VehicleState(0.0, 0.0, 11.5), 1.8, -1.5),  # alongside, LCV behind
+    (VehicleState(2.0, 0.4, 0.3), VehicleState(0.0, 0.0, 0.0), 0.5, 2.0),  # near standstill: no reversing
+])
+def test_stackelberg_equals_the_game_played_out_by_its_payoffs(lcv, lkv, t_lc, a_prev):
+    """stackelberg shares the predictions of both payoffs in one array: its (a*, a_f*) and headway are exactly
+    those of the game played out with follower_payoff and gt_payoff, candidate by candidate."""
+    p = GtParams()
+    a, a_f = np.asarray(p.accels), np.asarray(p.follower_accels)
+    resp = a_f[np.argmax(follower_payoff(a_f[None, :], a[:, None], lcv, lkv, t_lc, p), axis=1)]
+    u = [float(gt_payoff(a[i], resp[i], lcv, lkv, t_lc, a_prev, p)) for i in range(len(a))]
+    best = int(np.argmax(u))
+    a_star, af_star, headway = stackelberg(lcv, lkv, t_lc, a_prev, p)
+    assert (a_star, af_star) == (a[best], resp[best])
+    xl = lcv.x + 0.5 * (lcv.vx + max(lcv.vx + a_star * t_lc, 0.0)) * t_lc
+    xk = lkv.x + 0.5 * (lkv.vx + max(lkv.vx + af_star * t_lc, 0.0)) * t_lc
+    v_behind = max(lkv.vx + af_star * t_lc, 0.0) if xl >= xk else max(lcv.vx + a_star * t_lc, 0.0)
+    assert headway == pytest.approx(max(abs(xl - xk) - 4.5, 0.0) / max(v_behind, 0.1), rel=1e-12)
 
 
 def test_gt_lcv_changes_lanes_on_an_empty_road():

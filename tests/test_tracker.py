@@ -14,11 +14,11 @@ from sim_bridge.core.vehicle import VehicleState
 
 def test_first_two_updates_by_hand():
     f = AxisFilter(q=0.0, sigma_p=0.5, sigma_v=0.5)
-    assert list(f.step(np.array([10.0, 2.0]), 0.1)) == [10.0, 2.0]
+    assert list(f.step(10.0, 2.0, 0.1)) == [10.0, 2.0]
     assert f.P == pytest.approx(np.diag([0.25, 0.25]))
     # q = 0: predicted P = F R F' = [[0.25 + 0.01 * 0.25, 0.025], [0.025, 0.25]]; the update adds the
     # information of R: P2 = (P_pred^-1 + R^-1)^-1
-    x = f.step(np.array([10.3, 2.2]), 0.1)
+    x = f.step(10.3, 2.2, 0.1)
     P_pred = np.array([[0.2525, 0.025], [0.025, 0.25]])
     P2 = np.linalg.inv(np.linalg.inv(P_pred) + np.linalg.inv(np.diag([0.25, 0.25])))
     assert f.P == pytest.approx(P2, rel=1e-12)
@@ -33,7 +33,7 @@ def test_covariance_shrinks_to_the_riccati_steady_state():
     f = AxisFilter(q, sp, sv)
     traces = []
     for k in range(400):
-        f.step(np.array([k * dt * 10.0, 10.0]), dt)
+        f.step(k * dt * 10.0, 10.0, dt)
         traces.append(np.trace(f.P))
     assert all(b <= a + 1e-12 for a, b in zip(traces, traces[1:]))  # monotone from P = R
     F = np.array([[1.0, dt], [0.0, 1.0]])

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Protocol
 
 import numpy as np
@@ -150,6 +151,12 @@ def _ndtr(x):
     return ndtr(x)
 
 
+@lru_cache(maxsize=16)
+def _beta(q: float, mu_q: float, sigma_q: float) -> float:
+    """beta(q) = Phi((q - mu_q) / sigma_q), the weight of the space term (a constant of the parameters)."""
+    return float(_ndtr((q - mu_q) / sigma_q))
+
+
 def space_factor(t_gap, sigma: float):
     """2 Phi(t / sigma) - 1 on the signed time gap (LCV ahead > 0): grows with the longitudinal margin."""
     return 2.0 * _ndtr(np.asarray(t_gap) / sigma) - 1.0
@@ -174,31 +181,71 @@ def gt_payoff(a, a_f, lcv: VehicleState, lkv: VehicleState, t_lc: float, a_prev:
     ``a`` and ``a_f`` may be arrays (broadcast)."""
     xl, vl = _predict(lcv.x, lcv.vx, a, t_lc)
     xk, vk = _predict(lkv.x, lkv.vx, a_f, t_lc)
-    u_safety = 0.5 * (safety_factor(_headway(xl, vl, xk, vk), p.sigma_h)
-                      - safety_factor(_headway(lcv.x, lcv.vx, lkv.x, lkv.vx), p.sigma_h))
-    u_space = 0.5 * (space_factor((xl - xk) / np.maximum(vk, 0.1), p.sigma_space)
-                     - space_factor((lcv.x - lkv.x) / max(lkv.vx, 0.1), p.sigma_space))
-    beta = float(_ndtr((p.q - p.mu_q) / p.sigma_q))
-    f_w = np.exp(-p.w * np.square(np.asarray(a) - a_prev))
+    return _leader_payoff(switch_weight(a, a_prev, p.w), xl, xk, vk, safety_factor(_headway(xl, vl, xk, vk), p.sigma_h),
+                          safety_factor(_headway(lcv.x, lcv.vx, lkv.x, lkv.vx), p.sigma_h), lcv, lkv, p)
+
+
+def _leader_payoff(f_w, xl, xk, vk, sf_predicted, sf_now, lcv: VehicleState, lkv: VehicleState, p: GtParams):
+    """Eq. (17) from the switching weights, the predicted positions, the LKV's predicted speed and the
+    predicted and current safety factors."""
+    u_safety = 0.5 * (sf_predicted - sf_now)
+    # the predicted time gaps and the current one through one call of the normal CDF
+    t_gap = np.append((xl - xk) / np.maximum(vk, 0.1), (lcv.x - lkv.x) / max(lkv.vx, 0.1))
+    sp = space_factor(t_gap, p.sigma_space)
+    u_space = 0.5 * (sp[:-1].reshape(np.shape(u_safety)) - sp[-1])
+    beta = _beta(p.q, p.mu_q, p.sigma_q)
     return f_w * ((1 - beta) * u_safety + beta * u_space + 1.0) - 1.0
+
+
+def switch_weight(a, a_prev: float, w: float):
+    """f_w(a) = exp(-w (a - a_prev)^2): the leader's reluctance to change its acceleration."""
+    return np.exp(-w * np.square(np.asarray(a) - a_prev))
+
+
+#: f_w of a tuple of candidates: a_prev is one of them (or 0 at the start), so each is computed once
+_switch_weights = lru_cache(maxsize=64)(switch_weight)
 
 
 def follower_payoff(a_f, a, lcv: VehicleState, lkv: VehicleState, t_lc: float, p: GtParams):
     """The LKV's rational reaction, as the leader models it: keep the headway safe, gently."""
     xl, vl = _predict(lcv.x, lcv.vx, a, t_lc)
     xk, vk = _predict(lkv.x, lkv.vx, a_f, t_lc)
-    return safety_factor(_headway(xl, vl, xk, vk), p.sigma_h) - 0.05 * np.square(a_f)
+    return safety_factor(_headway(xl, vl, xk, vk), p.sigma_h) - _effort(a_f)
 
 
-def stackelberg(lcv: VehicleState, lkv: VehicleState, t_lc: float, a_prev: float, p: GtParams) -> tuple[float, float]:
-    """The leader's (LCV's) best a_X over the follower's (LKV's) best responses: (a*, a_f*)."""
-    a = np.asarray(p.accels)[:, None]
-    a_f = np.asarray(p.follower_accels)[None, :]
-    resp = np.argmax(follower_payoff(a_f, a, lcv, lkv, t_lc, p), axis=1)
-    af = np.asarray(p.follower_accels)[resp]
-    u = gt_payoff(a[:, 0], af, lcv, lkv, t_lc, a_prev, p)
+def _effort(a_f):
+    """The follower's effort term 0.05 a_f^2."""
+    return 0.05 * np.square(a_f)
+
+
+@lru_cache(maxsize=16)
+def _game(accels: tuple[float, ...], follower: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The leader's candidates as a column and the follower's as a row, each with one more entry for 'now' (no
+    prediction: t = 0), and the follower's effort terms (made once per parameter set)."""
+    a, a_f = np.asarray(accels), np.asarray(follower)
+    return np.append(a, 0.0)[:, None], np.append(a_f, 0.0)[None, :], _effort(a_f)
+
+
+def stackelberg(lcv: VehicleState, lkv: VehicleState, t_lc: float, a_prev: float,
+                p: GtParams) -> tuple[float, float, float]:
+    """The leader's (LCV's) best a_X over the follower's (LKV's) best responses: (a*, a_f*, the time headway
+    predicted for that pair).  Every candidate pair's prediction and safety factor is computed once, in one
+    array whose last row and column are the current state (the same numbers :func:`follower_payoff` and
+    :func:`gt_payoff` give)."""
+    accels = tuple(p.accels)
+    a, a_f, effort = _game(accels, tuple(p.follower_accels))
+    t_l, t_f = np.full(a.shape, t_lc), np.full(a_f.shape, t_lc)
+    t_l[-1, 0], t_f[0, -1] = 0.0, 0.0
+    xl, vl = _predict(lcv.x, lcv.vx, a, t_l)
+    xk, vk = _predict(lkv.x, lkv.vx, a_f, t_f)
+    h = _headway(xl, vl, xk, vk)
+    sf = safety_factor(h, p.sigma_h)
+    resp = np.argmax(sf[:-1, :-1] - effort, axis=1)
+    rows = np.arange(len(resp))
+    u = _leader_payoff(_switch_weights(accels, a_prev, p.w), xl[:-1, 0], xk[0, resp], vk[0, resp], sf[rows, resp],
+                       sf[-1, -1], lcv, lkv, p)
     best = int(np.argmax(u))
-    return float(a[best, 0]), float(af[best])
+    return float(a[best, 0]), float(a_f[0, resp[best]]), float(h[best, resp[best]])
 
 
 @dataclass
@@ -228,13 +275,11 @@ class GtDriver:
         lcv, lkv = obs.ego, obs.other
         y_rem = abs(lcv.y - obs.target_y)
         t_lc = max(y_rem * p.t_c / obs.lane_width, 0.5)
-        best_a, a_f = stackelberg(lcv, lkv, t_lc, self.a_prev, p)
+        best_a, _, headway = stackelberg(lcv, lkv, t_lc, self.a_prev, p)
         self.a_prev = best_a
         if self.started is None:
-            xl, vl = _predict(lcv.x, lcv.vx, best_a, t_lc)
-            xk, vk = _predict(lkv.x, lkv.vx, a_f, t_lc)
             alongside = abs(lcv.x - lkv.x) < LENGTH
-            if not alongside and float(_headway(xl, vl, xk, vk)) >= p.h_go:
+            if not alongside and headway >= p.h_go:
                 self.started, self.y_start = obs.t, lcv.y
         return Command(best_a, self._lateral(obs))
 

@@ -153,7 +153,7 @@ class Trace:
         """Record one step, without judging it (a real scene's run is judged by its own judge)."""
         self.t.append(t)
         for role, s in (("lkv", lkv), ("lcv", lcv)):
-            self.rows[role].append(tuple(getattr(s, f) for f in self.FIELDS))
+            self.rows[role].append((s.x, s.y, s.vx, s.vy, s.ax, s.ay, s.yaw))  # FIELDS
         self.cmds["lkv"].append((cmd_lkv.ax, cmd_lkv.ay))
         self.cmds["lcv"].append((cmd_lcv.ax, cmd_lcv.ay))
 

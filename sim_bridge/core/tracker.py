@@ -29,21 +29,29 @@ class TrackerSpec:
 
 class AxisFilter:
     """One constant-velocity Kalman filter on (position, velocity) with both measured (the 2 x 2 algebra
-    written out: it runs at every decision of every harsh run)."""
+    written out in floats: it runs at every decision of every harsh run)."""
 
     def __init__(self, q: float, sigma_p: float, sigma_v: float) -> None:
         self.q = q
         self.rp, self.rv = sigma_p**2, sigma_v**2
-        self.x: np.ndarray | None = None
-        self.P: np.ndarray | None = None
+        self.x: tuple[float, float] | None = None
+        self._p: tuple[float, float, float] | None = None  # the covariance's (p11, p12, p22)
 
-    def step(self, z: np.ndarray, dt: float) -> np.ndarray:
-        """Predict over ``dt`` (none before the first measurement), update with ``z``; the estimate."""
-        zp, zv = float(z[0]), float(z[1])
+    @property
+    def P(self) -> np.ndarray | None:
+        """The estimate's 2 x 2 covariance (None before the first measurement)."""
+        if self._p is None:
+            return None
+        a, b, d = self._p
+        return np.array([[a, b], [b, d]])
+
+    def step(self, zp: float, zv: float, dt: float) -> tuple[float, float]:
+        """Predict over ``dt`` (none before the first measurement), update with the measurement (zp, zv); the
+        estimate."""
         if self.x is None:
-            self.x, self.P = np.array([zp, zv]), np.diag([self.rp, self.rv])
+            self.x, self._p = (zp, zv), (self.rp, 0.0, self.rv)
             return self.x
-        (a, b), (_, d) = self.P
+        a, b, d = self._p
         q = self.q
         # predict: x = F x, P = F P F' + Q
         xp, xv = self.x[0] + dt * self.x[1], self.x[1]
@@ -54,11 +62,8 @@ class AxisFilter:
         k11, k12 = (a * s22 - b * b) / det, (b * s11 - a * b) / det
         k21, k22 = (b * s22 - d * b) / det, (d * s11 - b * b) / det
         ep, ev = zp - xp, zv - xv
-        self.x = np.array([xp + k11 * ep + k12 * ev, xv + k21 * ep + k22 * ev])
-        p11 = (1 - k11) * a - k12 * b
-        p12 = (1 - k11) * b - k12 * d
-        p22 = -k21 * b + (1 - k22) * d
-        self.P = np.array([[p11, p12], [p12, p22]])
+        self.x = (xp + k11 * ep + k12 * ev, xv + k21 * ep + k22 * ev)
+        self._p = ((1 - k11) * a - k12 * b, (1 - k11) * b - k12 * d, -k21 * b + (1 - k22) * d)
         return self.x
 
 
@@ -70,9 +75,9 @@ class Tracker:
         self.fy = AxisFilter(spec.q_y, sigma_y, sigma_vy)
 
     def step(self, x: float, y: float, vx: float, vy: float, dt: float) -> tuple[float, float, float, float]:
-        ex, evx = self.fx.step(np.array([x, vx]), dt)
-        ey, evy = self.fy.step(np.array([y, vy]), dt)
-        return float(ex), float(ey), float(evx), float(evy)
+        ex, evx = self.fx.step(float(x), float(vx), dt)
+        ey, evy = self.fy.step(float(y), float(vy), dt)
+        return ex, ey, evx, evy
 
     def covariance(self) -> np.ndarray:
         """4x4 covariance in the order (x, y, vx, vy) (x-axis and y-axis errors are independent)."""
