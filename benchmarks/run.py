@@ -148,10 +148,14 @@ def bench_evaluation(lines: list[str]) -> None:
     run_batch([("sdp", "sdp")], ["nominal"], 1000, 0, progress=False)
     w = time.perf_counter() - t
     lines.append(f"| SDP/SDP nominal | 1000 | {w:.1f} | {1000 / w:.0f} ({1000 / w / (200 / w1):.2f}x the baseline) |")
-    t = time.perf_counter()
-    run_batch([("idm", "gt"), ("idm", "sdp"), ("sdp", "gt"), ("sdp", "sdp")], ["nominal", "harsh"], 1000, 0, progress=False)
-    w = time.perf_counter() - t
-    lines.append(f"| whole Table III (4 pairs x 2 conditions) | 8000 | {w:.1f} | {8000 / w:.0f} |")
+    walls = []
+    for _ in range(3):  # this machine's speed varies from minute to minute: the fastest and slowest of 3
+        t = time.perf_counter()
+        run_batch([("idm", "gt"), ("idm", "sdp"), ("sdp", "gt"), ("sdp", "sdp")], ["nominal", "harsh"], 1000, 0,
+                  progress=False)
+        walls.append(time.perf_counter() - t)
+    lines.append(f"| whole Table III (4 pairs x 2 conditions), fastest and slowest of 3 | 8000 | {min(walls):.1f}-"
+                 f"{max(walls):.1f} | {8000 / min(walls):.0f} ({8000 / min(walls) / (200 / w1):.2f}x the baseline) |")
     print("\n".join(lines[-3:]), flush=True)
     lines.append("")
 

@@ -386,12 +386,13 @@ def _improve(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, 
 @nb.njit(parallel=True, cache=True, fastmath=True)
 def _expect(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, w_ax, w_ay, sup_n, sup_w, sup_p,
             T_im0, T_wi1, act_ax, act_ay, policy, c_self, c_next, out_v):
-    """Policy evaluation's backup: out_v = c_self J + c_next P_pi J, with P_pi J the expected
+    """Policy evaluation's backup for the LCV: out_v = c_self J + c_next P_pi J, with P_pi J the expected
     (interpolated) J of the next state; (1, -gamma) gives BiCGSTAB's product (I - gamma P_pi) J.
 
     Each state may use another action, so the innermost loop over v_int gathers straight from J: the
     per-state offsets (own action's vX' and v_int' nodes) are computed once per row, and each
-    gathered offset reads all four X'/Y' corners.
+    gathered offset reads all four X'/Y' corners (the LCV's few outcomes read few nodes: a slab of
+    corners, as the LKV's product builds, measured slower here).
     """
     NX, NY, NV, NVY, NI = policy.shape
     n_wax = T_kv0.shape[2]
@@ -410,7 +411,6 @@ def _expect(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, w
         acc = np.empty(NI)
         mf = np.empty(NI)
         ayi_m = np.empty(NI, np.int64)
-        wt = np.empty((n_wax, _vy_reach(T_lv0, T_wl1)))
         flat = J.reshape(-1)
         for j in range(NY):
             for k in range(NV):
@@ -433,23 +433,6 @@ def _expect(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, w
                                 frac[wx] = True
                         acc[m] = 0.0
                         mf[m] = T_wi1[m, axi]
-                    if not vy_own:
-                        # the LKV: sum the opponent's a_Y outcomes into weights over the vY' nodes, per
-                        # opponent a_X (up to 5 nodes, against 5 outcomes of 2 corners each)
-                        _lkv_vy_weights(T_lv0, T_wl1, w_ax, w_ay, sup_w, sup_p, i, j, k, l, ns, wt)
-                        lmin = _vy_min(T_lv0, l)
-                        for wx in range(n_wax):
-                            for c in range(wt.shape[1]):
-                                pw = wt[wx, c]
-                                if pw == 0.0:
-                                    continue
-                                lo = (lmin + c) * NI
-                                _gather_add(flat, acc, idx, kfr, mf, frac[wx], wx, NI,
-                                            u(lo + off[0]), u(lo + off[1]), u(lo + off[2]), u(lo + off[3]),
-                                            pw * wc[0], pw * wc[1], pw * wc[2], pw * wc[3], one, sku)
-                        for m in range(NI):
-                            out_v[i, j, k, l, m] = c_self * J[i, j, k, l, m] + c_next * acc[m]
-                        continue
                     for t in range(ns):
                         w = sup_w[i, j, k, t]
                         p = sup_p[i, j, k, t]
@@ -488,6 +471,82 @@ def _expect(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, w
                         out_v[i, j, k, l, m] = c_self * J[i, j, k, l, m] + c_next * acc[m]
 
 
+@nb.njit(parallel=True, cache=True, fastmath=True)
+def _expect_lkv(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, w_ax, w_ay, sup_n, sup_w, sup_p,
+                T_im0, T_wi1, act_ax, act_ay, policy, c_self, c_next, out_v):
+    """Policy evaluation's backup for the LKV (as :func:`_expect`).  Its 45 outcomes read many nodes, so a
+    row first sums its four X'/Y' corners into a slab of J over the (vX', vY', v_int') nodes its actions
+    and outcomes reach (contiguous runs), then each state sums the outcomes' vX' and vY' nodes (the
+    opponent's a_Y outcomes summed into vY' node weights once per row) out of the slab, interpolating
+    along v_int.  1.2-1.3x faster than gathering the corners per outcome (measured alone, one thread).
+    """
+    NX, NY, NV, NVY, NI = policy.shape
+    n_wax = T_kv0.shape[2]
+    n_ax = T_kv0.shape[1]
+    sk = NVY * NI
+    sy = NV * sk
+    sx = NY * sy
+    one = 1 if NI > 1 else 0
+    reach = _vy_reach(T_lv0, T_wl1)
+    for i in nb.prange(NX):
+        off = np.empty(4, np.int64)
+        wc = np.empty(4)
+        wt = np.empty((n_wax, reach))
+        slab = np.empty(NV * reach * NI)
+        used = np.empty(n_ax, np.bool_)
+        flat = J.reshape(-1)
+        for j in range(NY):
+            for k in range(NV):
+                ns = sup_n[i, j, k]
+                for l in range(NVY):
+                    _xy_corners(T_ix0, T_wx1, T_iy0, T_wy1, i, j, k, l, sx, sy, off, wc)
+                    _lkv_vy_weights(T_lv0, T_wl1, w_ax, w_ay, sup_w, sup_p, i, j, k, l, ns, wt)
+                    lmin = _vy_min(T_lv0, l)
+                    nc = 0  # vY' nodes lmin .. lmin + nc - 1 carry weight
+                    for c in range(reach):
+                        for wx in range(n_wax):
+                            if wt[wx, c] != 0.0:
+                                nc = c + 1
+                    # the vX' nodes this row's actions reach
+                    for axi in range(n_ax):
+                        used[axi] = False
+                    for m in range(NI):
+                        used[act_ax[policy[i, j, k, l, m]]] = True
+                    kmin = NV
+                    kmax = 0
+                    for axi in range(n_ax):
+                        if used[axi]:
+                            for wx in range(n_wax):
+                                k0 = T_kv0[k, axi, wx]
+                                kmin = min(kmin, k0)
+                                kmax = max(kmax, k0 + 1 if T_wv1[k, axi, wx] != 0.0 else k0)
+                    run = nc * NI
+                    w0, w1, w2, w3 = wc[0], wc[1], wc[2], wc[3]
+                    for kk in range(kmax - kmin + 1):
+                        base = (kmin + kk) * sk + lmin * NI
+                        o0, o1, o2, o3 = base + off[0], base + off[1], base + off[2], base + off[3]
+                        r0, r1, r2, r3 = flat[o0:o0 + run], flat[o1:o1 + run], flat[o2:o2 + run], flat[o3:o3 + run]
+                        dst = slab[kk * run:(kk + 1) * run]
+                        for q in range(run):
+                            dst[q] = w0 * r0[q] + w1 * r1[q] + w2 * r2[q] + w3 * r3[q]
+                    for m in range(NI):
+                        axi = act_ax[policy[i, j, k, l, m]]
+                        m0 = T_im0[m, axi]
+                        fm = T_wi1[m, axi]
+                        acc = 0.0
+                        for wx in range(n_wax):
+                            o = (T_kv0[k, axi, wx] - kmin) * run + m0
+                            fk = T_wv1[k, axi, wx]
+                            for c in range(nc):
+                                b = o + c * NI
+                                v = slab[b] + fm * (slab[b + one] - slab[b])
+                                if fk != 0.0:
+                                    v2 = slab[b + run] + fm * (slab[b + run + one] - slab[b + run])
+                                    v += fk * (v2 - v)
+                                acc += wt[wx, c] * v
+                        out_v[i, j, k, l, m] = c_self * J[i, j, k, l, m] + c_next * acc
+
+
 class Operator:
     """The MDP's Bellman operators on value arrays of the grid's shape."""
 
@@ -511,8 +570,9 @@ class Operator:
     def _product(self, J: np.ndarray, policy: np.ndarray, c_self: float, c_next: float, out: np.ndarray) -> None:
         """out = c_self J + c_next P_pi J, in place."""
         args = (J, *self._tables(), self.T.act_ax, self.T.act_ay, policy, c_self, c_next, out)
-        compiled(_expect, args)
-        _expect(*args)
+        kernel = _expect if self.T.vy_own else _expect_lkv
+        compiled(kernel, args)
+        kernel(*args)
 
     def local_max(self, d: np.ndarray) -> np.ndarray:
         """An upper bound, per state, of ``d`` over every next-state node any action and outcome can
