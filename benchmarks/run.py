@@ -48,19 +48,32 @@ print(json.dumps({{'states': cfg.n_states, 'actions': len(cfg.action_values), 'o
     return out
 
 
+def _streaming_pass_s(n: int = 1_278_585, repeats: int = 200) -> float:
+    """The machine's speed at this minute: the best time of one numpy pass (c = a + b) over a value array of the
+    default grid's size, in s.  The solver's products stream such arrays, so the ratio of a solve to this pass
+    compares solves measured on different days of this machine, whose speed varies several-fold."""
+    a, b, c = np.ones(n), np.ones(n), np.empty(n)
+    return min(timeit.repeat(lambda: np.add(a, b, out=c), number=1, repeat=repeats))
+
+
 def bench_default_solves(lines: list[str], repeats: int = 3) -> None:
-    """Each default MDP solved ``repeats`` times, each in a fresh process: this machine's speed varies
-    by 10-30 % from minute to minute, so the table gives the fastest and the slowest solve."""
+    """Each default MDP solved ``repeats`` times, each in a fresh process (this machine's speed varies from
+    minute to minute: the fastest and the slowest solve), each against a streaming pass measured just before."""
     lines += ["## Default MDPs (policy iteration, 2 cores)", "",
               f"| role | states | actions | opponent outcomes | iterations | wall s, fastest of {repeats} | slowest | "
-              "peak MB | policy changes per iteration |",
-              "|---|---|---|---|---|---|---|---|---|"]
+              "baseline: one streaming pass, ms | fastest solve in passes | peak MB | policy changes per iteration |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for role in ("lkv", "lcv"):
-        runs = [_solve_in_child(role) for _ in range(repeats)]
+        runs = []
+        for _ in range(repeats):
+            base = _streaming_pass_s()
+            runs.append({**_solve_in_child(role), "pass_s": base})
         r = runs[0]
+        fastest = min(runs, key=lambda x: x["wall_s"])
         walls = [x["wall_s"] for x in runs]
         lines.append(f"| {role.upper()} | {r['states']:,} | {r['actions']} | {r['outcomes']} | {r['iterations']} | "
-                     f"{min(walls):.1f} | {max(walls):.1f} | {max(x['peak_mb'] for x in runs):.0f} | {r['changes']} |")
+                     f"{min(walls):.1f} | {max(walls):.1f} | {fastest['pass_s'] * 1e3:.2f} | "
+                     f"{fastest['wall_s'] / fastest['pass_s']:,.0f} | {max(x['peak_mb'] for x in runs):.0f} | {r['changes']} |")
         print(lines[-1], flush=True)
     lines.append("")
 
@@ -162,45 +175,64 @@ def bench_evaluation(lines: list[str]) -> None:
 
 
 
-def bench_ros(lines: list[str]) -> None:
-    """Lockstep steps/s of the full node graph and the real-time factor of a 20 s scenario, against a bare
-    DDS ping-pong of the same process layout (1 clock, 5 repliers) in the same run."""
+def _pingpong(env: dict[str, str]) -> dict:
     import signal
-    import tempfile
 
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(150 + os.getpid() % 50))
-    env["PATH"] = f"{Path(sys.executable).parent}:{env['PATH']}"
     echoes = [subprocess.Popen([sys.executable, "-m", "benchmarks.pingpong", "echo", str(i)], cwd=ROOT, env=env)
               for i in range(5)]
     try:
         out = subprocess.run([sys.executable, "-m", "benchmarks.pingpong", "clock", "5", "2000"], cwd=ROOT, env=env,
                              capture_output=True, text=True, timeout=300).stdout
-        ping = json.loads(out.strip().splitlines()[-1])
+        return json.loads(out.strip().splitlines()[-1])
     finally:
         for p in echoes:
             p.send_signal(signal.SIGINT)
             p.wait(timeout=10)
-    lines += ["## Networked simulator (lockstep over DDS, all processes on this machine)", "",
-              "| job | steps | wall s | steps/s | real-time factor | ratio to ping-pong |", "|---|---|---|---|---|---|"]
-    lines.append(f"| bare DDS ping-pong, 1 clock + 5 repliers (baseline) | {ping['ticks']} | {ping['wall_s']:.1f} | "
-                 f"{ping['ticks_per_s']:.0f} | - | 1.0 |")
-    seed = _full_length_seed()  # an IDM/GT run into the 20 s time limit: a full-length scenario
-    recorded = {}
-    for label, extra in (("without recorder", ["--no-record"]), ("with mcap_recorder", ["--no-rrd"])):
-        with tempfile.TemporaryDirectory() as tmp:
-            subprocess.run(["bash", str(ROOT / "ros2_ws/launch/run_scenario.sh"), "--lkv", "idm", "--lcv", "gt", "--seed",
-                            str(seed), "--out", tmp, *extra], env=env, capture_output=True, timeout=600)
-            st = json.loads((Path(tmp) / "clock_stats.json").read_text())
-            if extra == ["--no-rrd"]:
-                from policy_tools.data.bag import read_bag
 
-                recorded = {"messages": sum(1 for _ in read_bag(tmp)), **st}
-        lines.append(f"| full graph {label}: 2 vehicles, 2 drivers, supervisor, clock (20 s scenario, dt 0.05) | "
-                     f"{st['steps']} | {st['wall_s']:.1f} | {st['steps_per_s']:.0f} | {st['real_time_factor']:.1f} | "
-                     f"{st['steps_per_s'] / ping['ticks_per_s']:.2f} |")
-    print("\n".join(lines[-3:]), flush=True)
-    lines += ["", f"The recorder stored {recorded['messages']} messages of the recorded run, "
-              f"{recorded['messages'] / recorded['wall_s']:.0f} messages/s at the simulator's lockstep pace.", ""]
+
+def _scenario(env: dict[str, str], seed: int, extra: list[str]) -> dict:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        subprocess.run(["bash", str(ROOT / "ros2_ws/launch/run_scenario.sh"), "--lkv", "idm", "--lcv", "gt", "--seed",
+                        str(seed), "--out", tmp, *extra], env=env, capture_output=True, timeout=600)
+        st = json.loads((Path(tmp) / "clock_stats.json").read_text())
+        if "--no-record" not in extra:
+            from policy_tools.data.bag import read_bag
+
+            st["messages"] = sum(1 for _ in read_bag(tmp))
+        return st
+
+
+def bench_ros(lines: list[str], rounds: int = 3) -> None:
+    """Lockstep steps/s of the full node graph (a 20 s scenario) without and with the recorder, against a bare DDS
+    ping-pong of the same process layout (1 clock, 5 repliers), each measured ``rounds`` times, interleaved: each
+    round's ratios are of figures measured minutes apart at most (this machine's speed varies several-fold over
+    an hour).  The clock's statistics say where a step's time goes: the mean wall time from its tick to each
+    participant's answer."""
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(150 + os.getpid() % 50))
+    env["PATH"] = f"{Path(sys.executable).parent}:{env['PATH']}"
+    seed = _full_length_seed()  # an IDM/GT run into the 20 s time limit: a full-length scenario
+    rows = []
+    for _ in range(rounds):
+        ping = _pingpong(env)
+        bare = _scenario(env, seed, ["--no-record"])
+        rec = _scenario(env, seed, ["--no-rrd"])
+        rows.append((ping, bare, rec))
+    lines += ["## Networked simulator (lockstep over DDS, all processes on this machine)", "",
+              f"{rounds} rounds, each measuring the ping-pong, the graph without and the graph with the recorder one "
+              "after the other.", "",
+              "| round | ping-pong ticks/s (baseline) | full graph, no recorder: steps/s (ratio to ping-pong) | "
+              "with mcap_recorder: steps/s (ratio to ping-pong; to no recorder) | recorded messages/s |",
+              "|---|---|---|---|---|"]
+    for i, (ping, bare, rec) in enumerate(rows, 1):
+        lines.append(f"| {i} | {ping['ticks_per_s']:.0f} | {bare['steps_per_s']:.0f} ({bare['steps_per_s'] / ping['ticks_per_s']:.2f}) | "
+                     f"{rec['steps_per_s']:.0f} ({rec['steps_per_s'] / ping['ticks_per_s']:.2f}; "
+                     f"{rec['steps_per_s'] / bare['steps_per_s']:.2f}) | {rec['messages'] / rec['wall_s']:.0f} |")
+    lines += ["", "Where a step's time goes (no recorder, mean wall ms from the tick to each answer, per round): "
+              + "; ".join(", ".join(f"{t} {ms:.2f}" for t, ms in bare.get("answer_ms", {}).items())
+                          + f" (step {1e3 / bare['steps_per_s']:.2f})" for _, bare, _ in rows), ""]
+    print("\n".join(lines[-(rounds + 4):]), flush=True)
 
 
 def bench_bag_writer(lines: list[str]) -> None:

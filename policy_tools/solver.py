@@ -478,7 +478,8 @@ def _expect_lkv(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_ow
     row first sums its four X'/Y' corners into a slab of J over the (vX', vY', v_int') nodes its actions
     and outcomes reach (contiguous runs), then each state sums the outcomes' vX' and vY' nodes (the
     opponent's a_Y outcomes summed into vY' node weights once per row) out of the slab, interpolating
-    along v_int.  1.2-1.3x faster than gathering the corners per outcome (measured alone, one thread).
+    along v_int.  Measured against gathering the corners per outcome: 1.15-1.3x a product alone (one thread),
+    0.86x the whole solve in two of three interleaved solves on a slowed machine, 1.04x in the third on a fast one.
     """
     NX, NY, NV, NVY, NI = policy.shape
     n_wax = T_kv0.shape[2]

@@ -55,7 +55,14 @@ def test_networked_run_matches_the_core_step_for_step(tmp_path, lkv, lcv, seed):
     assert summary["end_reason"] == direct["end_reason"] and summary["steps"] == direct["steps"]
     # step 0 was held the whole --start-delay (the recorder being ready early does not cut it short), so the
     # listener, which the clock does not wait for, was matched in time
-    assert json.loads((tmp_path / "run" / "clock_stats.json").read_text())["hold_s"] >= 6.0
+    stats = json.loads((tmp_path / "run" / "clock_stats.json").read_text())
+    assert stats["hold_s"] >= 6.0
+    # where a step's time goes: every awaited topic answered, within a step on average; a driver answers only
+    # after a vehicle's state reached it, so its command comes after the earlier of the two states
+    answer = stats["answer_ms"]
+    assert set(answer) == {"/lkv/odom", "/lcv/odom", "/lkv/cmd", "/lcv/cmd", "/run/status"}
+    assert all(0 < ms < 1e3 * stats["wall_s"] / (stats["steps"] - 1) for ms in answer.values()), stats
+    assert min(answer["/lkv/cmd"], answer["/lcv/cmd"]) > min(answer["/lkv/odom"], answer["/lcv/odom"]), answer
     for role in ("lkv", "lcv"):
         for f in ("x", "y", "vx", "vy"):
             assert summary["final"][role][f] == pytest.approx(direct["final"][role][f], abs=1e-9)

@@ -78,6 +78,8 @@ class SimClock(Node):
         self.topics = ([f"{r}/odom" for r in ROLES] + [f"{r}/cmd" for r in ROLES if r not in humans] + ["run/status"]
                        + (["traffic/status"] if traffic else []))
         self.seen = {t: -1 for t in self.topics}
+        self.answer_s = {t: 0.0 for t in self.topics}  # wall time from each tick to each topic's answer, summed
+        self.answer_n = {t: 0 for t in self.topics}
         self.accel_seen = {r: -1 for r in ROLES}
         self.k = 0
         self.exit_code = None
@@ -167,7 +169,11 @@ class SimClock(Node):
 
     def _answer(self, topic: str, t) -> None:
         if topic in self.seen:
-            self.seen[topic] = max(self.seen[topic], step_of(t, self.dt_ns))
+            step = step_of(t, self.dt_ns)
+            if step == self.k > self.seen[topic] and self.k > 0:  # this step's first answer on the topic
+                self.answer_s[topic] += time.monotonic() - self.last_tick
+                self.answer_n[topic] += 1
+            self.seen[topic] = max(self.seen[topic], step)
         self._try_advance()
 
     def _on_status(self, d: DiagnosticArray) -> None:
@@ -208,9 +214,13 @@ class SimClock(Node):
     def destroy_node(self) -> None:
         if self.stats_file and self.k > 0:
             wall = self.last_tick - self.first_tick
+            # where a step's time goes: the mean wall time from the tick to each participant's answer (the last
+            # of them is the step; the rest of the step is this clock's own handling)
+            answer_ms = {"/" + t: round(1e3 * s / max(self.answer_n[t], 1), 3) for t, s in self.answer_s.items()}
             write_file(self, self.stats_file, json.dumps({"steps": self.k, "wall_s": wall, "steps_per_s": self.k / wall,
                                                     "real_time_factor": self.k * self.dt / wall, "mode": self.mode,
-                                                    "hold_s": self.first_tick - self.created}))
+                                                    "hold_s": self.first_tick - self.created,
+                                                    "answer_ms": answer_ms}))
         super().destroy_node()
 
     def _watchdog(self) -> None:
