@@ -181,18 +181,20 @@ def gt_payoff(a, a_f, lcv: VehicleState, lkv: VehicleState, t_lc: float, a_prev:
     ``a`` and ``a_f`` may be arrays (broadcast)."""
     xl, vl = _predict(lcv.x, lcv.vx, a, t_lc)
     xk, vk = _predict(lkv.x, lkv.vx, a_f, t_lc)
-    return _leader_payoff(switch_weight(a, a_prev, p.w), xl, xk, vk, safety_factor(_headway(xl, vl, xk, vk), p.sigma_h),
-                          safety_factor(_headway(lcv.x, lcv.vx, lkv.x, lkv.vx), p.sigma_h), lcv, lkv, p)
+    sf = safety_factor(_headway(xl, vl, xk, vk), p.sigma_h)
+    f_w, xl, xk, vk, sf = np.broadcast_arrays(switch_weight(a, a_prev, p.w), xl, xk, vk, sf)
+    u = _leader_payoff(f_w.ravel(), np.append(xl, lcv.x), np.append(xk, lkv.x), np.append(vk, lkv.vx), sf.ravel(),
+                       safety_factor(_headway(lcv.x, lcv.vx, lkv.x, lkv.vx), p.sigma_h), p)  # the current state last
+    return u.reshape(xl.shape)
 
 
-def _leader_payoff(f_w, xl, xk, vk, sf_predicted, sf_now, lcv: VehicleState, lkv: VehicleState, p: GtParams):
-    """Eq. (17) from the switching weights, the predicted positions, the LKV's predicted speed and the
+def _leader_payoff(f_w, xl, xk, vk, sf_predicted, sf_now, p: GtParams):
+    """Eq. (17) from the switching weights, the predicted positions and LKV speeds of the candidates with the
+    current state's as the last element (the time gaps then go through one call of the normal CDF), and the
     predicted and current safety factors."""
     u_safety = 0.5 * (sf_predicted - sf_now)
-    # the predicted time gaps and the current one through one call of the normal CDF
-    t_gap = np.append((xl - xk) / np.maximum(vk, 0.1), (lcv.x - lkv.x) / max(lkv.vx, 0.1))
-    sp = space_factor(t_gap, p.sigma_space)
-    u_space = 0.5 * (sp[:-1].reshape(np.shape(u_safety)) - sp[-1])
+    sp = space_factor((xl - xk) / np.maximum(vk, 0.1), p.sigma_space)
+    u_space = 0.5 * (sp[:-1] - sp[-1])
     beta = _beta(p.q, p.mu_q, p.sigma_q)
     return f_w * ((1 - beta) * u_safety + beta * u_space + 1.0) - 1.0
 
@@ -219,11 +221,14 @@ def _effort(a_f):
 
 
 @lru_cache(maxsize=16)
-def _game(accels: tuple[float, ...], follower: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The leader's candidates as a column and the follower's as a row, each with one more entry for 'now' (no
-    prediction: t = 0), and the follower's effort terms (made once per parameter set)."""
-    a, a_f = np.asarray(accels), np.asarray(follower)
-    return np.append(a, 0.0)[:, None], np.append(a_f, 0.0)[None, :], _effort(a_f)
+def _game(accels: tuple[float, ...], follower: tuple[float, ...]) -> tuple[np.ndarray, ...]:
+    """The leader's candidates as a column and the follower's as a row, each with one more entry for 'now', the
+    follower's effort terms, and which entries are predicted (1) and which is 'now' (0: t = 0), as a column and
+    a row (made once per parameter set)."""
+    a, a_f = np.append(accels, 0.0)[:, None], np.append(follower, 0.0)[None, :]
+    pred_l, pred_f = np.ones(a.shape), np.ones(a_f.shape)
+    pred_l[-1, 0] = pred_f[0, -1] = 0.0
+    return a, a_f, _effort(np.asarray(follower)), pred_l, pred_f
 
 
 def stackelberg(lcv: VehicleState, lkv: VehicleState, t_lc: float, a_prev: float,
@@ -233,17 +238,16 @@ def stackelberg(lcv: VehicleState, lkv: VehicleState, t_lc: float, a_prev: float
     array whose last row and column are the current state (the same numbers :func:`follower_payoff` and
     :func:`gt_payoff` give)."""
     accels = tuple(p.accels)
-    a, a_f, effort = _game(accels, tuple(p.follower_accels))
-    t_l, t_f = np.full(a.shape, t_lc), np.full(a_f.shape, t_lc)
-    t_l[-1, 0], t_f[0, -1] = 0.0, 0.0
-    xl, vl = _predict(lcv.x, lcv.vx, a, t_l)
-    xk, vk = _predict(lkv.x, lkv.vx, a_f, t_f)
+    a, a_f, effort, pred_l, pred_f = _game(accels, tuple(p.follower_accels))
+    xl, vl = _predict(lcv.x, lcv.vx, a, pred_l * t_lc)  # the last entry: t = 0, the current state
+    xk, vk = _predict(lkv.x, lkv.vx, a_f, pred_f * t_lc)
     h = _headway(xl, vl, xk, vk)
     sf = safety_factor(h, p.sigma_h)
     resp = np.argmax(sf[:-1, :-1] - effort, axis=1)
-    rows = np.arange(len(resp))
-    u = _leader_payoff(_switch_weights(accels, a_prev, p.w), xl[:-1, 0], xk[0, resp], vk[0, resp], sf[rows, resp],
-                       sf[-1, -1], lcv, lkv, p)
+    pick = np.empty(len(resp) + 1, resp.dtype)  # each leader candidate's follower response, then 'now' against 'now'
+    pick[:-1], pick[-1] = resp, a_f.shape[1] - 1
+    u = _leader_payoff(_switch_weights(accels, a_prev, p.w), xl[:, 0], xk[0, pick], vk[0, pick],
+                       sf[:-1][np.arange(len(resp)), resp], sf[-1, -1], p)
     best = int(np.argmax(u))
     return float(a[best, 0]), float(a_f[0, resp[best]]), float(h[best, resp[best]])
 
