@@ -392,7 +392,8 @@ def _expect(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, w
     Each state may use another action, so the innermost loop over v_int gathers straight from J: the
     per-state offsets (own action's vX' and v_int' nodes) are computed once per row, and each
     gathered offset reads all four X'/Y' corners (the LCV's few outcomes read few nodes: a slab of
-    corners, as the LKV's product builds, measured slower here).
+    corners, as the LKV's product builds, measured slower here).  ``vy_own`` is True here: the operator
+    gives the LKV's products to :func:`_expect_lkv`, which takes the same arguments.
     """
     NX, NY, NV, NVY, NI = policy.shape
     n_wax = T_kv0.shape[2]
