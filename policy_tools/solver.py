@@ -244,6 +244,20 @@ def _gather_add(flat, acc, idx, kfr, mf, frac, wx, NI, o0, o1, o2, o3, w0, w1, w
                        + w2 * (v2 + fm * (flat[b + o2 + one] - v2)) + w3 * (v3 + fm * (flat[b + o3 + one] - v3)))
 
 
+@nb.njit(inline="always")
+def _corner_slab(flat, off, wc, kmin, kmax, lmin, run, sk, NI, slab):
+    """slab[vX' - kmin, vY' - lmin, v_int'] = sum over a row's four X'/Y' corners (offsets ``off``, weights
+    ``wc``) of J[X'_c, Y'_c, vX', vY', v_int'], for vX' in kmin..kmax and ``run`` contiguous (vY', v_int')
+    values from vY' = lmin."""
+    w0, w1, w2, w3 = wc[0], wc[1], wc[2], wc[3]
+    for kk in range(kmax - kmin + 1):
+        base = (kmin + kk) * sk + lmin * NI
+        o0, o1, o2, o3 = base + off[0], base + off[1], base + off[2], base + off[3]
+        r0, r1, r2, r3 = flat[o0:o0 + run], flat[o1:o1 + run], flat[o2:o2 + run], flat[o3:o3 + run]
+        dst = slab[kk * run:(kk + 1) * run]
+        for q in range(run):
+            dst[q] = w0 * r0[q] + w1 * r1[q] + w2 * r2[q] + w3 * r3[q]
+
 @nb.njit(parallel=True, cache=True, fastmath=True)
 def _improve(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, w_ax, w_ay, sup_n, sup_w, sup_p,
              T_im0, T_wi1, g_state, g_act, gamma, policy, tie_tol, rows, out_v, out_pol, out_gap):
@@ -304,15 +318,7 @@ def _improve(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_own, 
                 lmin = min(lmin, l0)
                 lmax = max(lmax, l0 + 1 if T_wl1[l, yi] != 0.0 else l0)
             run = (lmax - lmin + 1) * NI  # one vX' node's (vY', v_int') block
-            # slab[vX' - kmin, vY' - lmin, v_int'] = sum over the corners of wc * J[X'_c, Y'_c, vX', vY', v_int']
-            for kk in range(kmax - kmin + 1):
-                base = (kmin + kk) * sk + lmin * NI
-                o0, o1, o2, o3 = base + off[0], base + off[1], base + off[2], base + off[3]
-                r0, r1, r2, r3 = flat[o0:o0 + run], flat[o1:o1 + run], flat[o2:o2 + run], flat[o3:o3 + run]
-                dst = slab[kk * run:(kk + 1) * run]
-                w0, w1, w2, w3 = wc[0], wc[1], wc[2], wc[3]
-                for q in range(run):
-                    dst[q] = w0 * r0[q] + w1 * r1[q] + w2 * r2[q] + w3 * r3[q]
+            _corner_slab(flat, off, wc, kmin, kmax, lmin, run, sk, NI, slab)
             if not vy_own:  # the LKV's vY' moves with the opponent's a_Y alone: its weights, once per row
                 _lkv_vy_weights(T_lv0, T_wl1, w_ax, w_ay, sup_w, sup_p, i, j, k, l, ns, wt)
             for axi in range(n_ax):
@@ -523,14 +529,7 @@ def _expect_lkv(J, T_ix0, T_wx1, T_iy0, T_wy1, T_kv0, T_wv1, T_lv0, T_wl1, vy_ow
                                 kmin = min(kmin, k0)
                                 kmax = max(kmax, k0 + 1 if T_wv1[k, axi, wx] != 0.0 else k0)
                     run = nc * NI
-                    w0, w1, w2, w3 = wc[0], wc[1], wc[2], wc[3]
-                    for kk in range(kmax - kmin + 1):
-                        base = (kmin + kk) * sk + lmin * NI
-                        o0, o1, o2, o3 = base + off[0], base + off[1], base + off[2], base + off[3]
-                        r0, r1, r2, r3 = flat[o0:o0 + run], flat[o1:o1 + run], flat[o2:o2 + run], flat[o3:o3 + run]
-                        dst = slab[kk * run:(kk + 1) * run]
-                        for q in range(run):
-                            dst[q] = w0 * r0[q] + w1 * r1[q] + w2 * r2[q] + w3 * r3[q]
+                    _corner_slab(flat, off, wc, kmin, kmax, lmin, run, sk, NI, slab)
                     for m in range(NI):
                         axi = act_ax[policy[i, j, k, l, m]]
                         m0 = T_im0[m, axi]
