@@ -98,6 +98,23 @@ def test_collision_separating_axes(dx, dy, yaw, hit):
     assert metrics.collide(0.0, 0.0, 0.0, dx, dy, yaw) is hit
 
 
+def test_collision_shortcuts_agree_with_the_separating_axes():
+    """collide()'s shortcuts (bounding circles, then the lateral extents with a 1e-6 m margin) give the full
+    separating-axis test's answer, also for footprints whose lateral extents just touch or just miss."""
+    rng = np.random.default_rng(3)
+    n_hit = n_near = 0
+    for _ in range(4000):
+        yawa, yawb = rng.uniform(-0.6, 0.6, 2) if rng.random() < 0.7 else (0.0, 0.0)  # straight: side by side
+        reach = metrics.lateral_half_extent(yawa) + metrics.lateral_half_extent(yawb)
+        dx = rng.uniform(-5.0, 5.0)
+        dy = reach + rng.choice([-1e-5, -1e-7, 0.0, 1e-7, 2e-6, 1e-3, rng.uniform(-1.0, 1.0)])
+        full = metrics.overlap(metrics.footprint(0.0, 0.0, yawa), metrics.footprint(dx, dy, yawb))
+        assert metrics.collide(0.0, 0.0, yawa, dx, dy, yawb) is full, (dx, dy, yawa, yawb)
+        n_hit += full
+        n_near += abs(dy - reach) < 1e-3
+    assert 500 < n_hit < 3500 and n_near > 1000  # both answers, and many cases at the margin
+
+
 def test_distance_and_time_to_collision():
     a = metrics.footprint(0.0, 0.0, 0.0)
     assert metrics.distance(a, metrics.footprint(5.5, 0.0, 0.0)) == pytest.approx(1.0)

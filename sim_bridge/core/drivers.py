@@ -22,7 +22,7 @@ import numpy as np
 from .vehicle import LENGTH, WIDTH, VehicleState
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Observation:
     t: float
     ego: VehicleState
@@ -32,7 +32,7 @@ class Observation:
     target_y: float  # the centre of the lane the LCV changes into (the LKV's lane)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Command:
     ax: float
     ay: float = 0.0
@@ -143,12 +143,17 @@ def safety_factor(h, sigma: float):
     return 2.0 * (1.0 - np.exp(-np.square(h) / (2 * sigma * sigma))) - 1.0
 
 
+@lru_cache(maxsize=1)
+def _scipy_ndtr():
+    from scipy.special import ndtr
+
+    return ndtr
+
+
 def _ndtr(x):
     """The standard normal CDF (scipy.special, imported on the first GT decision: its import costs every node
     0.3 s at start)."""
-    from scipy.special import ndtr
-
-    return ndtr(x)
+    return _scipy_ndtr()(x)
 
 
 @lru_cache(maxsize=16)
@@ -164,9 +169,8 @@ def space_factor(t_gap, sigma: float):
 
 def _headway(x_lcv, v_lcv, x_lkv, v_lkv):
     """Time headway of whichever vehicle is behind (bumper-to-bumper gap over its speed)."""
-    ahead = x_lcv >= x_lkv
-    gap = np.maximum(np.where(ahead, x_lcv - x_lkv, x_lkv - x_lcv) - LENGTH, 0.0)
-    return gap / np.maximum(np.where(ahead, v_lkv, v_lcv), 0.1)
+    gap = np.maximum(np.abs(x_lcv - x_lkv) - LENGTH, 0.0)  # |a - b| is exactly a - b or b - a, whichever is >= 0
+    return gap / np.maximum(np.where(x_lcv >= x_lkv, v_lkv, v_lcv), 0.1)
 
 
 def _predict(x: float, v: float, a, t: float):
@@ -223,12 +227,12 @@ def _effort(a_f):
 @lru_cache(maxsize=16)
 def _game(accels: tuple[float, ...], follower: tuple[float, ...]) -> tuple[np.ndarray, ...]:
     """The leader's candidates as a column and the follower's as a row, each with one more entry for 'now', the
-    follower's effort terms, and which entries are predicted (1) and which is 'now' (0: t = 0), as a column and
-    a row (made once per parameter set)."""
+    follower's effort terms, which entries are predicted (1) and which is 'now' (0: t = 0), as a column and a
+    row, and the leader candidates' row indices (made once per parameter set)."""
     a, a_f = np.append(accels, 0.0)[:, None], np.append(follower, 0.0)[None, :]
     pred_l, pred_f = np.ones(a.shape), np.ones(a_f.shape)
     pred_l[-1, 0] = pred_f[0, -1] = 0.0
-    return a, a_f, _effort(np.asarray(follower)), pred_l, pred_f
+    return a, a_f, _effort(np.asarray(follower)), pred_l, pred_f, np.arange(len(accels))
 
 
 def stackelberg(lcv: VehicleState, lkv: VehicleState, t_lc: float, a_prev: float,
@@ -238,17 +242,17 @@ def stackelberg(lcv: VehicleState, lkv: VehicleState, t_lc: float, a_prev: float
     array whose last row and column are the current state (the same numbers :func:`follower_payoff` and
     :func:`gt_payoff` give)."""
     accels = tuple(p.accels)
-    a, a_f, effort, pred_l, pred_f = _game(accels, tuple(p.follower_accels))
+    a, a_f, effort, pred_l, pred_f, rows = _game(accels, tuple(p.follower_accels))
     xl, vl = _predict(lcv.x, lcv.vx, a, pred_l * t_lc)  # the last entry: t = 0, the current state
     xk, vk = _predict(lkv.x, lkv.vx, a_f, pred_f * t_lc)
     h = _headway(xl, vl, xk, vk)
     sf = safety_factor(h, p.sigma_h)
-    resp = np.argmax(sf[:-1, :-1] - effort, axis=1)
+    resp = (sf[:-1, :-1] - effort).argmax(axis=1)
     pick = np.empty(len(resp) + 1, resp.dtype)  # each leader candidate's follower response, then 'now' against 'now'
     pick[:-1], pick[-1] = resp, a_f.shape[1] - 1
     u = _leader_payoff(_switch_weights(accels, a_prev, p.w), xl[:, 0], xk[0, pick], vk[0, pick],
-                       sf[:-1][np.arange(len(resp)), resp], sf[-1, -1], p)
-    best = int(np.argmax(u))
+                       sf[rows, resp], sf[-1, -1], p)
+    best = int(u.argmax())
     return float(a[best, 0]), float(a_f[0, resp[best]]), float(h[best, resp[best]])
 
 

@@ -65,8 +65,13 @@ def distance(a: Polygon, b: Polygon) -> float:
     """Minimum distance between two convex polygons (0 if they overlap)."""
     if overlap(a, b):
         return 0.0
-    return min(_point_segment(px, py, Q[i], Q[(i + 1) % len(Q)])
-               for P, Q in ((a, b), (b, a)) for px, py in P for i in range(len(Q)))
+    best = math.inf
+    for P, Q in ((a, b), (b, a)):
+        edges = list(zip(Q, Q[1:] + Q[:1]))
+        for px, py in P:
+            for qa, qb in edges:
+                best = min(best, _point_segment(px, py, qa, qb))
+    return best
 
 
 def min_distance(xa, ya, yawa, xb, yb, yawb) -> float:
@@ -87,9 +92,16 @@ def min_distance(xa, ya, yawa, xb, yb, yawb) -> float:
     return best
 
 
+#: a margin, m, far above rounding and far below any distance that matters (the collision test's shortcut keeps it)
+_MARGIN = 1e-6
+
+
 def collide(xa: float, ya: float, yawa: float, xb: float, yb: float, yawb: float) -> bool:
-    """Footprint collision, with a bounding-circle shortcut."""
+    """Footprint collision, with two exact shortcuts: the bounding circles, then the bounding boxes across the road
+    (apart by more than a margin: vehicles in adjacent lanes)."""
     if math.hypot(xb - xa, yb - ya) > math.hypot(LENGTH, WIDTH):
+        return False
+    if abs(yb - ya) > lateral_half_extent(yawa) + lateral_half_extent(yawb) + _MARGIN:
         return False
     return overlap(footprint(xa, ya, yawa), footprint(xb, yb, yawb))
 

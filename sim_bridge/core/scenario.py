@@ -22,9 +22,11 @@ import numpy as np
 from . import metrics, peers
 from .drivers import Command, Driver, Observation
 from .tracker import Tracker, TrackerSpec
-from .vehicle import VehicleState, make_vehicle
+from .vehicle import LENGTH, WIDTH, VehicleState, make_vehicle
 
 CONDITIONS = ("nominal", "harsh")
+#: the largest lateral half extent of a footprint (any yaw), with a margin for rounding
+_REACH = math.hypot(LENGTH, WIDTH) / 2 + 1e-6
 KMH = 1 / 3.6
 
 
@@ -118,7 +120,7 @@ class Sensor:
     def observe(self, s: VehicleState) -> VehicleState:
         if not self.noisy:
             return s
-        e = self.rng.normal(0.0, 1.0, 4)
+        e = self.rng.normal(0.0, 1.0, 4).tolist()  # floats: the same arithmetic, without numpy scalars
         n = self.n
         z = (s.x + n.sigma_x * e[0], s.y + n.sigma_y * e[1], s.vx + n.sigma_vx * e[2], s.vy + n.sigma_vy * e[3])
         if self.tracker is not None:
@@ -141,6 +143,7 @@ class Trace:
 
     def __init__(self, cfg: ScenarioConfig, target_y: float = 0.0) -> None:
         self.cfg, self.target_y = cfg, target_y
+        self.road_edges = cfg.road_edges
         self.t: list[float] = []
         self.rows: dict[str, list[tuple[float, ...]]] = {"lkv": [], "lcv": []}
         self.cmds: dict[str, list[tuple[float, float]]] = {"lkv": [], "lcv": []}
@@ -164,8 +167,10 @@ class Trace:
             self.collision_time = t
             self.end_reason = "collision"
             return self.end_reason
-        lo, hi = self.cfg.road_edges
+        lo, hi = self.road_edges
         for role, v in (("lkv", lkv), ("lcv", lcv)):
+            if lo + _REACH < v.y < hi - _REACH:  # no yaw takes the footprint off the road
+                continue
             half = metrics.lateral_half_extent(v.yaw)
             if v.y - half < lo or v.y + half > hi:
                 self.off_road = role
@@ -243,22 +248,23 @@ class Simulation:
             d.reset()
         peers.pair(lkv, lcv)
         self.k = 0
+        self.every, self.dt = cfg.decision_every, cfg.dt
         self.trace = Trace(cfg)
 
     def observation(self, role: str) -> Observation:
         other = "lcv" if role == "lkv" else "lkv"
-        return Observation(self.k * self.cfg.dt, self.vehicles[role].state,
+        return Observation(self.k * self.dt, self.vehicles[role].state,
                            self.sensors[role].observe(self.vehicles[other].state), self.v0[role],
                            self.cfg.lane_width, 0.0)
 
     def step(self) -> str | None:
-        if self.k % self.cfg.decision_every == 0:
+        if self.k % self.every == 0:
             for role in ("lkv", "lcv"):
                 self.cmd[role] = self.drivers[role].decide(self.observation(role))
         for role in ("lkv", "lcv"):
-            self.vehicles[role].step(self.cmd[role].ax, self.cmd[role].ay, self.cfg.dt)
+            self.vehicles[role].step(self.cmd[role].ax, self.cmd[role].ay, self.dt)
         self.k += 1
-        return self.trace.add(self.k * self.cfg.dt, self.vehicles["lkv"].state, self.vehicles["lcv"].state,
+        return self.trace.add(self.k * self.dt, self.vehicles["lkv"].state, self.vehicles["lcv"].state,
                               self.cmd["lkv"], self.cmd["lcv"])
 
     def run(self) -> str:

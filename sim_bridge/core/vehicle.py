@@ -18,7 +18,7 @@ LENGTH = 4.5  # m, the footprint used for collisions (issue convention)
 WIDTH = 1.8
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class VehicleState:
     """Road frame (x along the road, y to the left), SI units; ax/ay are the applied accelerations."""
 
@@ -45,10 +45,12 @@ class PointMass:
 
     def step(self, ax: float, ay: float, dt: float) -> VehicleState:
         s = self.state
-        if s.vx + ax * dt < 0.0:
+        vx = s.vx + ax * dt
+        if vx < 0.0:
             ax = -s.vx / dt
-        self.state = VehicleState(s.x + s.vx * dt, s.y + s.vy * dt, s.vx + ax * dt, s.vy + ay * dt, ax, ay,
-                                  math.atan2(s.vy + ay * dt, max(s.vx + ax * dt, 1e-6)))
+            vx = s.vx + ax * dt
+        vy = s.vy + ay * dt
+        self.state = VehicleState(s.x + s.vx * dt, s.y + s.vy * dt, vx, vy, ax, ay, math.atan2(vy, max(vx, 1e-6)))
         return self.state
 
 
