@@ -75,15 +75,15 @@ def distance(a: Polygon, b: Polygon) -> float:
 
 
 def min_distance(xa, ya, yawa, xb, yb, yawb) -> float:
-    """Minimum footprint distance over a run.  The separation of the footprints' projections on the x
-    and y axes is a lower bound of their distance, so steps are tested in the order of that bound and
-    the search stops once the bound exceeds the best distance found."""
+    """Minimum footprint distance over a run.  The distance between the footprints' bounding boxes (axis-aligned)
+    is a lower bound of their distance, so steps are tested in the order of that bound and the search stops once
+    the bound reaches the best distance found."""
     xa, ya, yawa, xb, yb, yawb = (np.asarray(v, float) for v in (xa, ya, yawa, xb, yb, yawb))
     def extent(yaw):
         c, s = np.abs(np.cos(yaw)), np.abs(np.sin(yaw))
         return LENGTH / 2 * c + WIDTH / 2 * s, LENGTH / 2 * s + WIDTH / 2 * c
     ea, eb = extent(yawa), extent(yawb)
-    lb = np.maximum(np.maximum(np.abs(xb - xa) - ea[0] - eb[0], np.abs(yb - ya) - ea[1] - eb[1]), 0.0)
+    lb = np.hypot(np.maximum(np.abs(xb - xa) - ea[0] - eb[0], 0.0), np.maximum(np.abs(yb - ya) - ea[1] - eb[1], 0.0))
     best = math.inf
     for i in np.argsort(lb, kind="stable"):
         if lb[i] >= best:
