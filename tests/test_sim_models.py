@@ -73,6 +73,40 @@ def test_stackelberg_equals_the_game_played_out_by_its_payoffs(lcv, lkv, t_lc, a
     assert headway == pytest.approx(max(abs(xl - xk) - 4.5, 0.0) / max(v_behind, 0.1), rel=1e-12)
 
 
+def test_gt_kernels_compute_the_payoffs_numbers_bit_for_bit():
+    """The compiled Stackelberg kernels give, bit for bit, the numbers of the numpy payoffs (predictions,
+    headways, safety factors, the follower's responses, the time gaps, the leader's choice) over 300 random
+    states, the stopped and the reversing-limited ones included."""
+    from scipy.special import ndtr
+
+    from sim_bridge.core import drivers
+
+    rng = np.random.default_rng(11)
+    p = GtParams()
+    k = drivers._kernels()
+    a, a_f, effort = drivers._game(tuple(p.accels), tuple(p.follower_accels))
+    for _ in range(300):
+        lcv = VehicleState(rng.uniform(-30.0, 30.0), 3.5 * rng.random(), rng.choice([0.0, rng.uniform(0.0, 30.0)]))
+        lkv = VehicleState(rng.uniform(-5.0, 5.0), 0.0, rng.uniform(0.0, 30.0))
+        t_lc, a_prev = rng.uniform(0.5, 3.0), rng.choice(a)
+        xl, vl, xk, vk, h, q = k.predict(lcv.x, lcv.vx, lkv.x, lkv.vx, a, a_f, t_lc, 2 * p.sigma_h * p.sigma_h)
+        XL, VL = drivers._predict(lcv.x, lcv.vx, a[:-1, None], t_lc)
+        XK, VK = drivers._predict(lkv.x, lkv.vx, a_f[None, :-1], t_lc)
+        assert np.array_equal(xl, np.append(XL, lcv.x)) and np.array_equal(vl, np.append(VL, lcv.vx))
+        assert np.array_equal(xk, np.append(XK, lkv.x)) and np.array_equal(vk, np.append(VK, lkv.vx))
+        H = drivers._headway(XL, VL, XK, VK)
+        assert np.array_equal(h[:-1, :-1], H)
+        e = np.exp(q)
+        assert np.array_equal(2.0 * (1.0 - e[:-1, :-1]) - 1.0, drivers.safety_factor(H, p.sigma_h))
+        resp, sf_pred, sf_now, z = k.follow(e, effort, xl, xk, vk, p.sigma_space)
+        assert np.array_equal(resp, np.argmax(follower_payoff(a_f[None, :-1], a[:-1, None], lcv, lkv, t_lc, p), axis=1))
+        assert sf_now == drivers.safety_factor(drivers._headway(lcv.x, lcv.vx, lkv.x, lkv.vx), p.sigma_h)
+        assert np.array_equal(z[:-1], (XL[:, 0] - XK[0, resp]) / np.maximum(VK[0, resp], 0.1) / p.sigma_space)
+        u = gt_payoff(a[:-1], a_f[resp], lcv, lkv, t_lc, a_prev, p)
+        f_w, beta = drivers.switch_weight(a[:-1], a_prev, p.w), drivers._beta(p.q, p.mu_q, p.sigma_q)
+        assert k.best(ndtr(z), sf_pred, sf_now, f_w, beta) == int(np.argmax(u))
+
+
 def test_gt_lcv_changes_lanes_on_an_empty_road():
     sim = Simulation(ScriptedDriver("lkv"), GtDriver(), initial_conditions(0), ScenarioConfig(), 0)
     sim.vehicles["lkv"].state = VehicleState(-200.0, 0.0, 10.0)  # far behind: no interaction

@@ -224,36 +224,37 @@ def _effort(a_f):
     return 0.05 * np.square(a_f)
 
 
+@lru_cache(maxsize=1)
+def _kernels():
+    """:mod:`.gt_kernels`, imported when the first :class:`GtDriver` is made, not with this module (numba's import
+    would cost every node 0.3-0.9 s at start), compiled or loaded from numba's cache under the compile lock."""
+    from policy_tools.cache import compile_lock  # policy_tools sets numba's cache folder first
+
+    with compile_lock():
+        from . import gt_kernels
+    return gt_kernels
+
+
 @lru_cache(maxsize=16)
 def _game(accels: tuple[float, ...], follower: tuple[float, ...]) -> tuple[np.ndarray, ...]:
-    """The leader's candidates as a column and the follower's as a row, each with one more entry for 'now', the
-    follower's effort terms, which entries are predicted (1) and which is 'now' (0: t = 0), as a column and a
-    row, and the leader candidates' row indices (made once per parameter set)."""
-    a, a_f = np.append(accels, 0.0)[:, None], np.append(follower, 0.0)[None, :]
-    pred_l, pred_f = np.ones(a.shape), np.ones(a_f.shape)
-    pred_l[-1, 0] = pred_f[0, -1] = 0.0
-    return a, a_f, _effort(np.asarray(follower)), pred_l, pred_f, np.arange(len(accels))
+    """The leader's and the follower's candidates, each with one more entry for 'now', and the follower's effort
+    terms (made once per parameter set)."""
+    return np.append(accels, 0.0), np.append(follower, 0.0), _effort(np.asarray(follower))
 
 
 def stackelberg(lcv: VehicleState, lkv: VehicleState, t_lc: float, a_prev: float,
                 p: GtParams) -> tuple[float, float, float]:
     """The leader's (LCV's) best a_X over the follower's (LKV's) best responses: (a*, a_f*, the time headway
-    predicted for that pair).  Every candidate pair's prediction and safety factor is computed once, in one
-    array whose last row and column are the current state (the same numbers :func:`follower_payoff` and
-    :func:`gt_payoff` give)."""
+    predicted for that pair).  Every candidate pair's prediction and safety factor is computed once, in a table
+    whose last row and column are the current state, by the compiled kernels of :mod:`.gt_kernels` with numpy's
+    exp and scipy's normal CDF between them: the same numbers :func:`follower_payoff` and :func:`gt_payoff` give."""
     accels = tuple(p.accels)
-    a, a_f, effort, pred_l, pred_f, rows = _game(accels, tuple(p.follower_accels))
-    xl, vl = _predict(lcv.x, lcv.vx, a, pred_l * t_lc)  # the last entry: t = 0, the current state
-    xk, vk = _predict(lkv.x, lkv.vx, a_f, pred_f * t_lc)
-    h = _headway(xl, vl, xk, vk)
-    sf = safety_factor(h, p.sigma_h)
-    resp = (sf[:-1, :-1] - effort).argmax(axis=1)
-    pick = np.empty(len(resp) + 1, resp.dtype)  # each leader candidate's follower response, then 'now' against 'now'
-    pick[:-1], pick[-1] = resp, a_f.shape[1] - 1
-    u = _leader_payoff(_switch_weights(accels, a_prev, p.w), xl[:, 0], xk[0, pick], vk[0, pick],
-                       sf[rows, resp], sf[-1, -1], p)
-    best = int(u.argmax())
-    return float(a[best, 0]), float(a_f[0, resp[best]]), float(h[best, resp[best]])
+    a, a_f, effort = _game(accels, tuple(p.follower_accels))
+    k = _kernels()
+    xl, _, xk, vk, h, q = k.predict(lcv.x, lcv.vx, lkv.x, lkv.vx, a, a_f, t_lc, 2 * p.sigma_h * p.sigma_h)
+    resp, sf_pred, sf_now, z = k.follow(np.exp(q), effort, xl, xk, vk, p.sigma_space)
+    i = k.best(_ndtr(z), sf_pred, sf_now, _switch_weights(accels, a_prev, p.w), _beta(p.q, p.mu_q, p.sigma_q))
+    return float(a[i]), float(a_f[resp[i]]), float(h[i, resp[i]])
 
 
 @dataclass
@@ -268,6 +269,7 @@ class GtDriver:
     def __post_init__(self) -> None:
         if self.role != "lcv":
             raise ValueError("the game-theory controller drives the lane-changing vehicle (role 'lcv')")
+        _kernels()  # compiled (or loaded) now, not at the first decision; processes forked later inherit them
         self.reset()
 
     def reset(self) -> None:
