@@ -10,7 +10,7 @@ exponents of :func:`predict`, then scipy's ``ndtr`` of the time gaps of :func:`f
 Entries of the leader's (``a``, n) and the follower's (``a_f``, m) candidates: the last of each is 'now' (t = 0,
 the current state), as in :func:`sim_bridge.core.drivers.stackelberg`.  The kernels are typed, so importing
 this module compiles them (or loads them from numba's cache): import it under
-:func:`policy_tools.cache.compile_lock`, as :func:`sim_bridge.core.drivers.stackelberg` does.
+:func:`policy_tools.cache.compile_lock`, as :func:`sim_bridge.core.drivers._kernels` does.
 """
 from __future__ import annotations
 
