@@ -73,38 +73,59 @@ def test_stackelberg_equals_the_game_played_out_by_its_payoffs(lcv, lkv, t_lc, a
     assert headway == pytest.approx(max(abs(xl - xk) - 4.5, 0.0) / max(v_behind, 0.1), rel=1e-12)
 
 
-def test_gt_kernels_compute_the_payoffs_numbers_bit_for_bit():
-    """The compiled Stackelberg kernels give, bit for bit, the numbers of the numpy payoffs (predictions,
-    headways, safety factors, the follower's responses, the time gaps, the leader's choice) over 300 random
-    states, the stopped and the reversing-limited ones included."""
+def _numpy_game(lcv, lkv, t_lc, a_prev, p):
+    """The Stackelberg game as numpy computed it before the compiled kernels (the oracle): the headways of every
+    candidate pair with 'now' last, the follower's responses, the time gaps and the leader's payoffs."""
+    from sim_bridge.core import drivers
+
+    a, a_f = np.append(p.accels, 0.0)[:, None], np.append(p.follower_accels, 0.0)[None, :]
+    pred_l, pred_f = np.ones(a.shape), np.ones(a_f.shape)
+    pred_l[-1, 0] = pred_f[0, -1] = 0.0
+    xl, vl = drivers._predict(lcv.x, lcv.vx, a, pred_l * t_lc)
+    xk, vk = drivers._predict(lkv.x, lkv.vx, a_f, pred_f * t_lc)
+    ahead = xl >= xk
+    h = np.maximum(np.where(ahead, xl - xk, xk - xl) - 4.5, 0.0) / np.maximum(np.where(ahead, vk, vl), 0.1)
+    sf = drivers.safety_factor(h, p.sigma_h)
+    resp = np.argmax(sf[:-1, :-1] - 0.05 * np.square(np.asarray(p.follower_accels)), axis=1)
+    pick = np.append(resp, a_f.shape[1] - 1)
+    z = (xl[:, 0] - xk[0, pick]) / np.maximum(vk[0, pick], 0.1) / p.sigma_space
+    u = drivers._leader_payoff(drivers.switch_weight(np.asarray(p.accels), a_prev, p.w), xl[:, 0], xk[0, pick],
+                               vk[0, pick], sf[:-1][np.arange(len(resp)), resp], sf[-1, -1], p)
+    return h, resp, z, u
+
+
+@pytest.mark.parametrize("params", [GtParams(), GtParams(q=0.8, sigma_h=0.7, sigma_space=1.6, w=0.4),
+                                    GtParams(accels=(-2.0, 0.0, 2.0), follower_accels=(-1.0, 1.0))])
+def test_gt_kernels_compute_the_numpy_games_numbers_bit_for_bit(params):
+    """The compiled Stackelberg kernels give, bit for bit, the numbers of the game as numpy computed it (headways
+    with the 'now' row and column, the safety factors' exponents, the follower's responses, the time gaps, the
+    leader's payoffs, the decision) over 300 random states: stopped vehicles, equal positions (ties of 'ahead')
+    and both signs of the gap included."""
     from scipy.special import ndtr
 
     from sim_bridge.core import drivers
 
     rng = np.random.default_rng(11)
-    p = GtParams()
+    p = params
     k = drivers._kernels()
     a, a_f, effort = drivers._game(tuple(p.accels), tuple(p.follower_accels))
-    for _ in range(300):
-        lcv = VehicleState(rng.uniform(-30.0, 30.0), 3.5 * rng.random(), rng.choice([0.0, rng.uniform(0.0, 30.0)]))
-        lkv = VehicleState(rng.uniform(-5.0, 5.0), 0.0, rng.uniform(0.0, 30.0))
+    den = 2 * p.sigma_h * p.sigma_h
+    for n in range(300):
+        x_lkv = rng.uniform(-5.0, 5.0)
+        x_lcv = x_lkv if n % 10 == 0 else rng.uniform(-30.0, 30.0)  # equal positions now and then
+        lcv = VehicleState(x_lcv, 3.5 * rng.random(), 0.0 if n % 7 == 0 else rng.uniform(0.0, 30.0))
+        lkv = VehicleState(x_lkv, 0.0, 0.0 if n % 5 == 0 else rng.uniform(0.0, 30.0))
         t_lc, a_prev = rng.uniform(0.5, 3.0), rng.choice(a)
-        xl, vl, xk, vk, h, q = k.predict(lcv.x, lcv.vx, lkv.x, lkv.vx, a, a_f, t_lc, 2 * p.sigma_h * p.sigma_h)
-        XL, VL = drivers._predict(lcv.x, lcv.vx, a[:-1, None], t_lc)
-        XK, VK = drivers._predict(lkv.x, lkv.vx, a_f[None, :-1], t_lc)
-        assert np.array_equal(xl, np.append(XL, lcv.x)) and np.array_equal(vl, np.append(VL, lcv.vx))
-        assert np.array_equal(xk, np.append(XK, lkv.x)) and np.array_equal(vk, np.append(VK, lkv.vx))
-        H = drivers._headway(XL, VL, XK, VK)
-        assert np.array_equal(h[:-1, :-1], H)
-        e = np.exp(q)
-        assert np.array_equal(2.0 * (1.0 - e[:-1, :-1]) - 1.0, drivers.safety_factor(H, p.sigma_h))
-        resp, sf_pred, sf_now, z = k.follow(e, effort, xl, xk, vk, p.sigma_space)
-        assert np.array_equal(resp, np.argmax(follower_payoff(a_f[None, :-1], a[:-1, None], lcv, lkv, t_lc, p), axis=1))
-        assert sf_now == drivers.safety_factor(drivers._headway(lcv.x, lcv.vx, lkv.x, lkv.vx), p.sigma_h)
-        assert np.array_equal(z[:-1], (XL[:, 0] - XK[0, resp]) / np.maximum(VK[0, resp], 0.1) / p.sigma_space)
-        u = gt_payoff(a[:-1], a_f[resp], lcv, lkv, t_lc, a_prev, p)
-        f_w, beta = drivers.switch_weight(a[:-1], a_prev, p.w), drivers._beta(p.q, p.mu_q, p.sigma_q)
-        assert k.best(ndtr(z), sf_pred, sf_now, f_w, beta) == int(np.argmax(u))
+        H, RESP, Z, U = _numpy_game(lcv, lkv, t_lc, a_prev, p)
+        xl, vl, xk, vk, h, q = k.predict(lcv.x, lcv.vx, lkv.x, lkv.vx, a, a_f, t_lc, 4.5, den)
+        assert np.array_equal(h, H) and np.array_equal(q, -np.square(H) / den)
+        resp, sf_pred, sf_now, z = k.follow(np.exp(q), effort, xl, xk, vk, p.sigma_space)
+        assert np.array_equal(resp, RESP) and np.array_equal(z, Z)
+        u = k.leader_payoffs(ndtr(z), sf_pred, sf_now, drivers._switch_weights(tuple(p.accels), a_prev, p.w),
+                             drivers._beta(p.q, p.mu_q, p.sigma_q))
+        assert np.array_equal(u, U)
+        best = int(np.argmax(U))
+        assert stackelberg(lcv, lkv, t_lc, a_prev, p) == (a[best], a_f[RESP[best]], H[best, RESP[best]])
 
 
 def test_gt_lcv_changes_lanes_on_an_empty_road():
@@ -134,19 +155,36 @@ def test_collision_separating_axes(dx, dy, yaw, hit):
 
 def test_collision_shortcuts_agree_with_the_separating_axes():
     """collide()'s shortcuts (bounding circles, then the lateral extents with a 1e-6 m margin) give the full
-    separating-axis test's answer, also for footprints whose lateral extents just touch or just miss."""
+    separating-axis test's answer, also for footprints whose lateral extents just touch or just miss (by less
+    than the test's own 1e-9 m tolerance too), either vehicle above, far down the road."""
     rng = np.random.default_rng(3)
     n_hit = n_near = 0
-    for _ in range(4000):
+    for _ in range(6000):
         yawa, yawb = rng.uniform(-0.6, 0.6, 2) if rng.random() < 0.7 else (0.0, 0.0)  # straight: side by side
         reach = metrics.lateral_half_extent(yawa) + metrics.lateral_half_extent(yawb)
+        xa, ya = rng.uniform(-1e3, 1e3), rng.uniform(-3.0, 6.0)
         dx = rng.uniform(-5.0, 5.0)
-        dy = reach + rng.choice([-1e-5, -1e-7, 0.0, 1e-7, 2e-6, 1e-3, rng.uniform(-1.0, 1.0)])
-        full = metrics.overlap(metrics.footprint(0.0, 0.0, yawa), metrics.footprint(dx, dy, yawb))
-        assert metrics.collide(0.0, 0.0, yawa, dx, dy, yawb) is full, (dx, dy, yawa, yawb)
+        dy = (reach + rng.choice([-1e-5, -1e-7, 0.0, 5e-10, 1e-9, 1.5e-9, 1e-7, 2e-6, 1e-3, rng.uniform(-1.0, 1.0)]))
+        dy *= rng.choice([-1.0, 1.0])
+        full = metrics.overlap(metrics.footprint(xa, ya, yawa), metrics.footprint(xa + dx, ya + dy, yawb))
+        assert metrics.collide(xa, ya, yawa, xa + dx, ya + dy, yawb) is full, (xa, ya, dx, dy, yawa, yawb)
         n_hit += full
-        n_near += abs(dy - reach) < 1e-3
-    assert 500 < n_hit < 3500 and n_near > 1000  # both answers, and many cases at the margin
+        n_near += abs(abs(dy) - reach) < 1e-3
+    assert 500 < n_hit < 5000 and n_near > 1500  # both answers, and many cases at the margin
+
+
+def test_min_distance_prunes_to_the_exhaustive_minimum():
+    """min_distance, which skips steps whose bounding boxes are farther apart than the best distance found, gives
+    the minimum over every step's footprint distance (to rounding: the bound and the distance round differently)."""
+    rng = np.random.default_rng(8)
+    for _ in range(200):
+        n = 40
+        xa, xb = np.cumsum(rng.uniform(0.0, 1.5, n)), rng.uniform(-8.0, 8.0) + np.cumsum(rng.uniform(0.0, 1.5, n))
+        ya, yb = rng.uniform(-0.3, 0.3, n), rng.uniform(0.5, 3.8, n)
+        yawa, yawb = (rng.uniform(-0.3, 0.3, n) * (rng.random() < 0.5) for _ in range(2))  # straight half the time
+        exhaustive = min(metrics.distance(metrics.footprint(xa[i], ya[i], yawa[i]), metrics.footprint(xb[i], yb[i], yawb[i]))
+                         for i in range(n))
+        assert metrics.min_distance(xa, ya, yawa, xb, yb, yawb) == pytest.approx(exhaustive, rel=1e-12, abs=1e-12)
 
 
 def test_distance_and_time_to_collision():

@@ -137,6 +137,11 @@ class GtParams:
     kp: float = 0.2
     ki: float = 0.5  # PI gains on the yaw-rate error
 
+    def __post_init__(self) -> None:
+        for name in ("accels", "follower_accels"):
+            if len(getattr(self, name)) < 1:
+                raise ValueError(f"GtParams.{name} needs at least one candidate acceleration, got {getattr(self, name)!r}")
+
 
 def safety_factor(h, sigma: float):
     """SF(h) = 2 (1 - exp(-h^2 / (2 sigma^2))) - 1: -1 at zero headway, about +1 beyond 3 s."""
@@ -251,9 +256,10 @@ def stackelberg(lcv: VehicleState, lkv: VehicleState, t_lc: float, a_prev: float
     accels = tuple(p.accels)
     a, a_f, effort = _game(accels, tuple(p.follower_accels))
     k = _kernels()
-    xl, _, xk, vk, h, q = k.predict(lcv.x, lcv.vx, lkv.x, lkv.vx, a, a_f, t_lc, 2 * p.sigma_h * p.sigma_h)
+    xl, _, xk, vk, h, q = k.predict(lcv.x, lcv.vx, lkv.x, lkv.vx, a, a_f, t_lc, LENGTH, 2 * p.sigma_h * p.sigma_h)
     resp, sf_pred, sf_now, z = k.follow(np.exp(q), effort, xl, xk, vk, p.sigma_space)
-    i = k.best(_ndtr(z), sf_pred, sf_now, _switch_weights(accels, a_prev, p.w), _beta(p.q, p.mu_q, p.sigma_q))
+    u = k.leader_payoffs(_ndtr(z), sf_pred, sf_now, _switch_weights(accels, a_prev, p.w), _beta(p.q, p.mu_q, p.sigma_q))
+    i = int(u.argmax())
     return float(a[i]), float(a_f[resp[i]]), float(h[i, resp[i]])
 
 
@@ -269,7 +275,7 @@ class GtDriver:
     def __post_init__(self) -> None:
         if self.role != "lcv":
             raise ValueError("the game-theory controller drives the lane-changing vehicle (role 'lcv')")
-        _kernels()  # compiled (or loaded) now, not at the first decision; processes forked later inherit them
+        _kernels()  # compiled (or loaded) now, not at the first decision (a forked worker inherits them)
         self.reset()
 
     def reset(self) -> None:

@@ -5,7 +5,9 @@ call costing more than its arithmetic.  These kernels do the same operations, el
 same order (so the same IEEE results), in three calls.  The two transcendental functions stay outside, in the
 libraries the payoffs of :mod:`sim_bridge.core.drivers` use, because their results are not the C library's to
 the last bit (numpy's exp has its own SIMD implementation, the normal CDF is scipy's): numpy's ``exp`` of the
-exponents of :func:`predict`, then scipy's ``ndtr`` of the time gaps of :func:`follow`, then :func:`best`.
+exponents of :func:`predict`, then scipy's ``ndtr`` of the time gaps of :func:`follow`, then
+:func:`leader_payoffs`.  ``error_model="numpy"``: a division by zero gives inf or NaN, as in numpy, instead of
+raising.
 
 Entries of the leader's (``a``, n) and the follower's (``a_f``, m) candidates: the last of each is 'now' (t = 0,
 the current state), as in :func:`sim_bridge.core.drivers.stackelberg`.  The kernels are typed, so importing
@@ -17,13 +19,11 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from .vehicle import LENGTH
-
 
 @nb.njit(inline="always")
 def _maximum(x: float, floor: float) -> float:
-    """np.maximum(x, floor): NaN propagates."""
-    return x if x >= floor or x != x else floor
+    """np.maximum(x, floor): NaN propagates, and -0.0 against a floor of 0.0 gives 0.0."""
+    return x if x > floor or x != x else floor
 
 
 @nb.njit(inline="always")
@@ -43,11 +43,12 @@ def _argmax(x) -> int:
 F8, V8, M8 = nb.float64, nb.float64[::1], nb.float64[:, ::1]
 
 
-@nb.njit((F8, F8, F8, F8, V8, V8, F8, F8), cache=True)
+@nb.njit((F8, F8, F8, F8, V8, V8, F8, F8, F8), cache=True, error_model="numpy")
 def predict(x_lcv: float, v_lcv: float, x_lkv: float, v_lkv: float, a: np.ndarray, a_f: np.ndarray, t_lc: float,
-            denominator: float):
+            length: float, denominator: float):
     """Both vehicles after t_lc s of each candidate (constant acceleration, no reversing), the time headway of
-    each pair and the safety factor's exponent -h^2 / ``denominator`` (2 sigma_h^2, computed by the caller).
+    each pair (bumper to bumper: centres less ``length``) and the safety factor's exponent -h^2 / ``denominator``
+    (2 sigma_h^2, computed by the caller).
     Returns (x_lcv, v_lcv per leader candidate, x_lkv, v_lkv per follower candidate, h, exponent)."""
     n, m = len(a), len(a_f)
     xl, vl, xk, vk = np.empty(n), np.empty(n), np.empty(m), np.empty(m)
@@ -62,13 +63,13 @@ def predict(x_lcv: float, v_lcv: float, x_lkv: float, v_lkv: float, a: np.ndarra
     h, q = np.empty((n, m)), np.empty((n, m))
     for i in range(n):
         for j in range(m):
-            gap = _maximum(abs(xl[i] - xk[j]) - LENGTH, 0.0)
+            gap = _maximum(abs(xl[i] - xk[j]) - length, 0.0)
             h[i, j] = gap / _maximum(vk[j] if xl[i] >= xk[j] else vl[i], 0.1)
             q[i, j] = -(h[i, j] * h[i, j]) / denominator
     return xl, vl, xk, vk, h, q
 
 
-@nb.njit((M8, V8, V8, V8, V8, F8), cache=True)
+@nb.njit((M8, V8, V8, V8, V8, F8), cache=True, error_model="numpy")
 def follow(e: np.ndarray, effort: np.ndarray, xl: np.ndarray, xk: np.ndarray, vk: np.ndarray, sigma_space: float):
     """From e = exp(exponent): the safety factors 2 (1 - e) - 1, the follower's best response to each leader
     candidate (max of safety factor - effort), the safety factor of each such pair and of 'now', and the
@@ -88,9 +89,10 @@ def follow(e: np.ndarray, effort: np.ndarray, xl: np.ndarray, xk: np.ndarray, vk
     return resp, sf_pred, 2.0 * (1.0 - e[n - 1, m - 1]) - 1.0, z
 
 
-@nb.njit((V8, V8, F8, V8, F8), cache=True)
-def best(phi: np.ndarray, sf_pred: np.ndarray, sf_now: float, f_w: np.ndarray, beta: float) -> int:
-    """The leader's candidate of the largest eq. (17) payoff, from phi = Phi(z) of :func:`follow`'s time gaps."""
+@nb.njit((V8, V8, F8, V8, F8), cache=True, error_model="numpy")
+def leader_payoffs(phi: np.ndarray, sf_pred: np.ndarray, sf_now: float, f_w: np.ndarray, beta: float) -> np.ndarray:
+    """Eq. (17) for each leader candidate against its follower's response, from phi = Phi(z) of :func:`follow`'s
+    time gaps."""
     n = len(sf_pred)
     u = np.empty(n)
     sp_now = 2.0 * phi[n] - 1.0
@@ -98,4 +100,4 @@ def best(phi: np.ndarray, sf_pred: np.ndarray, sf_now: float, f_w: np.ndarray, b
         u_safety = 0.5 * (sf_pred[i] - sf_now)
         u_space = 0.5 * ((2.0 * phi[i] - 1.0) - sp_now)
         u[i] = f_w[i] * ((1 - beta) * u_safety + beta * u_space + 1.0) - 1.0
-    return _argmax(u)
+    return u
