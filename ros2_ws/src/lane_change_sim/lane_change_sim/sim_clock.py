@@ -258,7 +258,7 @@ class SimClock(Node):
             missing = list(dict.fromkeys([t for t in missing if t.endswith("/odom")] or missing))
             if "run/status" in missing:  # the supervisor judges a step once both vehicles' accelerations are in too
                 missing = [f"{r}/accel" for r in ROLES if self.accel_seen[r] < self.k] or missing
-            nodes = [self.owner_names.get(t, OWNERS[t]) for t in missing] + [f"/{o}" for o in sorted(self.awaited)]
+            nodes = [self._owner(t) for t in missing] + [f"/{o}" for o in sorted(self.awaited)]
             names = ", ".join([f"{n} ({'/' + t})" for n, t in zip(nodes, missing)]
                               + [f"/{o} (/observers/ready)" for o in sorted(self.awaited)])
             self._fault(f"{names} stopped answering at t = {self.k * self.dt:.2f} s (no reply for {waited:.1f} s)",
@@ -266,6 +266,13 @@ class SimClock(Node):
         elif time.monotonic() - max(self.last_tick, self.last_repeat) > 0.5:
             self.last_repeat = time.monotonic()
             self._publish()  # repeat the step while waiting (late joiners, lost best-effort subscribers)
+
+    def _owner(self, topic: str) -> str:
+        """Who publishes ``topic``, to name in a fault: the graph's answer now if it names the nodes (at step 0 a
+        node's name may not have been discovered yet, and a stopped node is still in the graph), else the names
+        looked up at step 0, else the topic's usual owner."""
+        known = [n for n in publisher_nodes(self, "/" + topic) if n.startswith("/")]
+        return ",".join(known) if known else self.owner_names.get(topic, OWNERS[topic])
 
     def _check_single_publishers(self) -> None:
         """Mid-run, each of the run's topics has one publisher: a second one is another run's node on this
