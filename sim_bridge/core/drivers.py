@@ -187,7 +187,8 @@ def _predict(x: float, v: float, a, t: float):
 def gt_payoff(a, a_f, lcv: VehicleState, lkv: VehicleState, t_lc: float, a_prev: float, p: GtParams):
     """Eq. (17): U_total = f_w(a) ((1 - beta(q)) U_safety + beta(q) U_space + 1) - 1, predicting both
     vehicles over the lane-change horizon ``t_lc`` with constant accelerations (LCV a, LKV a_f).
-    ``a`` and ``a_f`` may be arrays (broadcast)."""
+    ``a`` and ``a_f`` may be arrays (broadcast).  This and :func:`follower_payoff` are the equations' numpy form,
+    the reference :func:`stackelberg`'s compiled kernels are tested against (same numbers, bit for bit)."""
     xl, vl = _predict(lcv.x, lcv.vx, a, t_lc)
     xk, vk = _predict(lkv.x, lkv.vx, a_f, t_lc)
     sf = safety_factor(_headway(xl, vl, xk, vk), p.sigma_h)
