@@ -378,6 +378,85 @@ def test_a_foreign_mcap_is_not_reindexed_and_a_killed_bag_is(tmp_path):
     assert _tree(tmp_path) == before
 
 
+class _KillPoints:
+    """The bag's raw file with every write short (at most ``step`` bytes: the writer must finish it) and the
+    file's bytes kept after each system call that changes it: what a SIGKILL at that moment leaves."""
+
+    def __init__(self, f, path: Path, step: int, flushed) -> None:
+        self.f, self.path, self.step, self.flushed = f, path, step, flushed
+        self.states: list[tuple[bytes, int]] = []  # (the file, messages whose flush had returned)
+
+    def write(self, data) -> int:
+        n = self.f.write(data[:self.step])
+        self.states.append((self.path.read_bytes(), self.flushed()))
+        return n
+
+    def truncate(self, *size) -> int:
+        n = self.f.truncate(*size)
+        self.states.append((self.path.read_bytes(), self.flushed()))
+        return n
+
+    def seek(self, *args) -> int:
+        return self.f.seek(*args)
+
+    def tell(self) -> int:
+        return self.f.tell()
+
+    def close(self) -> None:
+        self.f.close()
+
+
+def test_a_recorder_killed_at_any_write_leaves_every_flushed_message(tmp_path):
+    """CI once found a bag that neither reader could open (the writer had written a chunk over the
+    provisional end of its last flush, a kill came before the next one, and the old end's footer was left
+    at the file's end, its index pointing into the new chunk).  Here the file is taken after every system
+    call of a recording (writes cut short at 200 bytes, many chunks and flushes): each state reads with
+    no error, holds every message flushed before it and nothing but the first messages written, in order;
+    and the states a kill leaves unfinished are reindexed into bags that rosbags opens."""
+    from rosbags.highlevel import AnyReader
+
+    from policy_tools.data.bag import BagContents, read_bag, typestore
+    from sim_bridge.recording.bag_writer import BagWriter, reindex
+
+    ts = typestore()
+    String = ts.types["std_msgs/msg/String"]
+    sent: list[bytes] = []
+    flushed = [0]
+    w = BagWriter(tmp_path / "bag", chunk_size=1024)
+    kills = _KillPoints(w._file._f, w.path, 200, lambda: flushed[0])
+    w._file._f = kills
+    w.add_topic("/notes", "std_msgs/msg/String")
+    for i in range(240):
+        sent.append(bytes(ts.serialize_cdr(String(data=f"note {i} " + "x" * (i % 37)), "std_msgs/msg/String")))
+        w.write("/notes", i * 50_000_000, sent[-1])
+        if i % 12 == 11:
+            w.flush()
+            flushed[0] = i + 1
+    w.close()
+    flushed[0] = len(sent)
+    meta = (tmp_path / "bag" / "metadata.yaml").read_bytes()
+    assert len(kills.states) > 100
+    unfinished = 0
+    for k, (data, done) in enumerate(kills.states):
+        f = tmp_path / f"state{k}.mcap"
+        f.write_bytes(data)
+        contents = BagContents()
+        got = [m.data for m in read_bag(f, None, contents)]
+        assert done <= len(got) and got == sent[:len(got)], (k, done, len(got), contents)
+        if contents.truncated and unfinished % 4 == 0:  # a sample of the states without an end: reindexed
+            folder = tmp_path / f"killed{k}"
+            folder.mkdir()
+            f.rename(folder / "bag_0.mcap")
+            (folder / "metadata.yaml").write_bytes(meta)
+            assert reindex(folder).truncated
+            with AnyReader([folder]) as reader:
+                assert [bytes(d) for _, _, d in reader.messages()] == got
+        unfinished += bool(contents.truncated)
+        f.unlink(missing_ok=True)
+    assert unfinished > 0  # the cut writes were seen
+    assert got == sent and not contents.truncated  # the last state: the closed bag
+
+
 # ---- numbers: one check (policy_tools.values) for options, config fields, node parameters and the environment:
 # finite, of its kind, in its range; the message names the option or field, the file, the value and the range ----
 

@@ -2,10 +2,11 @@
 
 :func:`read_bag` yields every message of a bag folder (``metadata.yaml`` + ``*.mcap``) or of a bare
 ``.mcap`` file in log-time order.  A file that was never closed (a killed recorder) is read up to its last
-flush: this project's writer ends the file at every flush with a footer without a summary (the report
-calls it unindexed); a file of another writer that just stops (no footer, maybe half a chunk at the end) is
-read record by record up to its last complete chunk, and the report says where it stopped.  Messages are decoded with the rosbags type store (ROS 2 Jazzy types, no
-rclpy needed).
+flush: this project's writer ends the file at every flush with the summary so far (or, with an mcap version
+it cannot copy the writer of, a footer without a summary: the report calls it unindexed); a file that just
+stops (a kill during a write, or another writer's: no closing magic, maybe half a chunk at the end) is read
+record by record up to its last complete record, and the report says where it stopped.  Messages are
+decoded with the rosbags type store (ROS 2 Jazzy types, no rclpy needed).
 
 :func:`read_bag_scene` turns a bag of this simulator (``/lkv/odom``, ``/lcv/odom``, and the lane width
 from ``/run/initial_conditions``) into a :class:`Scene` for the lane-change extractor, so a TPM can be
@@ -152,11 +153,10 @@ def _read_file(f: Path, topics: set[str] | None, contents: BagContents) -> list[
         end = size if closed else _complete_end(fh, size)
         fh.seek(0)
         stream = _Prefix(fh, end)
-        header = footer = False
+        header = False
         try:
             for rec in StreamReader(io.BufferedReader(stream), validate_crcs=True, record_size_limit=size).records:
                 header |= isinstance(rec, Header)
-                footer |= isinstance(rec, Footer)
                 state.add(rec)
                 if isinstance(rec, Footer) and not rec.summary_start:  # the writer's provisional end: not closed
                     contents.unindexed[str(f)] = len(state.out)
@@ -169,7 +169,7 @@ def _read_file(f: Path, topics: set[str] | None, contents: BagContents) -> list[
         except DataError:
             raise
         except EndOfFile:
-            if closed or footer or stream.left:
+            if closed or stream.left:  # (a footer without the magic after it: a kill before the file's last bytes)
                 raise DataError(f"{f}: corrupt MCAP file (a record runs past the end of the file)") from None
             if not header:
                 raise DataError(f"{f}: ends before its MCAP header is complete: nothing to read") from None

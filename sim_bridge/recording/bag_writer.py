@@ -126,21 +126,27 @@ class DiskFullError(OSError):
 
 
 class _SealedFile:
-    """The bag's file as the MCAP writer sees it (``write``, ``tell``, ``flush``): unbuffered, every write
-    complete, and after :meth:`seal` followed by a provisional end that the next write overwrites."""
+    """The bag's file as the MCAP writer sees it (``write``, ``tell``, ``flush``).  The writer's records are
+    held in memory and reach the file only at :meth:`seal`, which removes the provisional end of the seal
+    before and writes the held records and a new end in one write: a process killed at any moment leaves
+    the last seal's complete file, or (for the microseconds between the truncation and the write) that file
+    without its end or with part of the new records (read up to the last complete record), never a stale
+    end whose index points into new data."""
 
     def __init__(self, path: Path) -> None:
         self._f = path.open("xb", buffering=0)
-        self._pos = 0  # where the data ends (the MCAP writer's offsets)
+        self._pos = 0  # where the data ends, held records included (the MCAP writer's offsets)
+        self._held = bytearray()  # records written since the last seal
         self._sealed_at: int | None = None  # data end of the last seal: the file is complete up to there
         self._end = b""  # the provisional end written there
 
+    @property
+    def held(self) -> int:
+        """Bytes written since the last seal (not yet in the file)."""
+        return len(self._held)
+
     def write(self, data) -> int:
-        if self._sealed_at is not None:
-            self._f.seek(self._pos)  # over the provisional end
-        view = memoryview(data)
-        while view:  # an unbuffered write may be short (a full disk): finish it, or raise
-            view = view[self._f.write(view):]
+        self._held += data
         self._pos += len(data)
         return len(data)
 
@@ -148,26 +154,31 @@ class _SealedFile:
         return self._pos
 
     def flush(self) -> None:
-        pass  # unbuffered
+        pass  # the file changes only at seals
 
     def seal(self, end: bytes) -> None:
-        """End the file here with ``end`` (the provisional end): a complete file up to the data written so far."""
-        self._f.seek(self._pos)
-        self.write_raw(end)
-        self._f.truncate()
+        """Write the held records and end the file after them with ``end`` (the provisional end; empty after
+        the writer's own end): a complete file up to the data written so far."""
+        at = self._pos - len(self._held)
+        if self._sealed_at is not None:
+            self._f.truncate(at)  # the previous end first: a short write must not leave its tail behind
+        self._f.seek(at)
+        view = memoryview(bytes(self._held) + end)
+        while view:  # an unbuffered write may be short (a full disk): finish it, or raise
+            view = view[self._f.write(view):]
+        self._held.clear()
         self._sealed_at, self._end = self._pos, end
 
-    def write_raw(self, data: bytes) -> None:
-        view = memoryview(data)
-        while view:
-            view = view[self._f.write(view):]
-
     def roll_back(self) -> None:
-        """After a failed write: back to the last seal (truncating frees the space the provisional end needs)."""
+        """After a failed seal: back to the last seal (truncating frees the space its end needs), the records
+        held since then dropped."""
+        self._held.clear()
         if self._sealed_at is None:
+            self._pos = 0
+            self._f.truncate(0)
             return
-        self._f.truncate(self._sealed_at)
         self._pos = self._sealed_at
+        self._f.truncate(self._sealed_at)
         self.seal(self._end)
 
     def close(self) -> None:
@@ -272,6 +283,8 @@ class BagWriter:
         tp = self.topics[topic]
         self._guard(self._w.add_message, tp.channel, log_time=t_ns, publish_time=t_ns, data=data, sequence=tp.count)
         tp.count += 1
+        if self._file.held:  # the writer completed a chunk: into the file with it
+            self._guard(self._seal)
         self.start_ns = t_ns if self.start_ns is None else min(self.start_ns, t_ns)
         self.end_ns = max(self.end_ns, t_ns)
 
@@ -298,6 +311,7 @@ class BagWriter:
             try:
                 self._guard(self._w.add_metadata, "rosbag2", {"serialized_metadata": _yaml(info)})
                 self._guard(self._w.finish)
+                self._guard(self._file.seal, b"")  # the writer's own end, held by the file until now
             except DiskFullError:
                 pass  # rolled back to the last seal: readable, with the summary of that moment
         self._file.close()
