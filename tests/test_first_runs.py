@@ -114,6 +114,38 @@ def test_sdp_driver_started_by_hand_uses_the_same_cache(tmp_path):
     assert Path(_driver_policies(bag)["lcv"]).parent == policies_dir()
 
 
+def test_a_node_stopped_while_it_solves_ends_at_once(tmp_path):
+    """SIGTERM to an SDP driver still being made (about to solve its policy, 10 s and more here) ends it
+    within 5 s of the signal, exit 0, no traceback (before: it finished the solve first, and a launcher
+    stopping a run that failed at start waited for it)."""
+    import signal
+    import time
+
+    node_env = {**plain_env(), "LANE_CHANGE_CACHE": str(tmp_path / "empty-cache"), "NUMBA_CACHE_DIR": str(numba_dir())}
+    log = tmp_path / "driver.txt"
+    with open(log, "w") as f:
+        p = subprocess.Popen([BIN / "sdp_driver", "--ros-args", "-r", "__ns:=/lcv"], env=node_env, stdout=f,
+                             stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 120
+        while "solving it now" not in log.read_text() and time.monotonic() < deadline:
+            assert p.poll() is None, log.read_text()
+            time.sleep(0.1)
+        assert p.poll() is None, log.read_text()
+        p.send_signal(signal.SIGTERM)
+        t0 = time.monotonic()
+        rc = p.wait(timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    text = log.read_text()
+    assert rc == 0 and "Traceback" not in text, text
+    assert took < 5.0, f"{took:.1f} s after SIGTERM\n{text}"
+    assert not (tmp_path / "empty-cache/policies").is_dir() or not list((tmp_path / "empty-cache/policies").glob("*.npz"))
+
+
 def test_an_empty_cache_is_solved_first_with_progress_then_the_run_goes(tmp_path):
     """The launcher solves what is missing before any node starts, saying so, with a progress bar."""
     from sim_bridge.core.scenario import ScenarioConfig

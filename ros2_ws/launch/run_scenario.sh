@@ -454,22 +454,26 @@ if [ -n "${SCRIPT_FAULT:-}" ]; then  # this script judged the run: stop the part
     [ "${PIDS[$i]}" = 0 ] || is_observer "${NAMES[$i]}" || { kill -CONT "${PIDS[$i]}" 2>/dev/null; kill -TERM "${PIDS[$i]}" 2>/dev/null; }
   done
 fi
-# the observers close their output by themselves at the end of the run: give them 5 s (woken, should
-# they be stopped), then stop them; one that had to be stopped missed the end of the run
-rec_rc=""
-for i in "${!PIDS[@]}"; do
-  name=${NAMES[$i]}; pid=${PIDS[$i]}
-  is_observer "$name" || continue
-  if [ "$pid" = 0 ]; then [ "$name" = mcap_recorder ] && rec_rc=${rec_died:-0}; continue; fi
-  for _ in $(seq 1 50); do { [ -n "${SCRIPT_FAULT:-}" ] || ! kill -0 "$pid" 2>/dev/null; } && break; sleep 0.1; done
-  if kill -0 "$pid" 2>/dev/null; then
-    kill -CONT "$pid"; kill -TERM "$pid"
-    for _ in $(seq 1 50); do kill -0 "$pid" 2>/dev/null || break; sleep 0.1; done
-    kill -0 "$pid" 2>/dev/null && kill -KILL "$pid"
-    [ "$status" = 20 ] || [ "$status" = 2 ] ||
-      OBSERVER_FAULTS+=("$(ros_name "$name") did not see the end of the run (stopped or behind): its output ends before it")
+# the observers close their output by themselves at the end of the run: give them 5 s together (none after a
+# fault this script judged), then stop them all at once and give them 5 s more together (each closes its output
+# on SIGTERM; woken first, should it be stopped); one that had to be stopped missed the end of the run
+alive_of() { local i; for i in "$@"; do kill -0 "${PIDS[$i]}" 2>/dev/null && echo "$i"; done; }
+obs=(); for i in "${!PIDS[@]}"; do is_observer "${NAMES[$i]}" && [ "${PIDS[$i]}" != 0 ] && obs+=("$i"); done
+rec_rc=""  # the recorder's exit status (one that ended already: as the loop above saw it)
+for i in "${!NAMES[@]}"; do [ "${NAMES[$i]}" = mcap_recorder ] && [ "${PIDS[$i]}" = 0 ] && rec_rc=${rec_died:-0}; done
+if [ -z "${SCRIPT_FAULT:-}" ]; then
+  for _ in $(seq 1 50); do [ -z "$(alive_of "${obs[@]}")" ] && break; sleep 0.1; done
+fi
+late=($(alive_of "${obs[@]}"))
+for i in "${late[@]}"; do kill -CONT "${PIDS[$i]}" 2>/dev/null; kill -TERM "${PIDS[$i]}" 2>/dev/null; done
+for _ in $(seq 1 50); do [ -z "$(alive_of "${late[@]}")" ] && break; sleep 0.1; done
+for i in $(alive_of "${late[@]}"); do kill -KILL "${PIDS[$i]}" 2>/dev/null; done
+for i in "${obs[@]}"; do
+  name=${NAMES[$i]}
+  wait "${PIDS[$i]}"; rc=$?; PIDS[$i]=0
+  if [[ " ${late[*]} " == *" $i "* ]] && [ "$status" != 20 ] && [ "$status" != 2 ]; then
+    OBSERVER_FAULTS+=("$(ros_name "$name") did not see the end of the run (stopped or behind): its output ends before it")
   fi
-  wait "$pid"; rc=$?; PIDS[$i]=0
   [ "$name" = mcap_recorder ] && rec_rc=$rc
   [ "$name" = mcap_recorder ] && [ $rc = 28 ] &&  # the disk filled up as the recorder closed the bag
     OBSERVER_FAULTS+=("/mcap_recorder the disk of $OUT is full: the bag ends before the run (readable up to its last flush)")

@@ -13,6 +13,7 @@ import signal
 import sys
 import threading
 import time
+import traceback
 from typing import Any, Callable
 
 import rclpy
@@ -346,12 +347,20 @@ def executor():
         return SingleThreadedExecutor()
 
 
+class _StoppedWhileMaking(BaseException):
+    """SIGINT, SIGTERM or SIGHUP while the node was being made (a BaseException: no ``except Exception`` in the
+    making swallows it)."""
+
+
 def run(make: Callable[[], Node], argv: list[str] | None = None) -> int:
     """rclpy main: spin until Ctrl-C, SIGTERM, SIGHUP or the node asks to stop; returns the node's exit code.
     A node started by run_scenario.sh (``LCS_LAUNCHER_PID``) gets SIGTERM when the script dies, however it died.
 
     SIGINT, SIGTERM and SIGHUP only ask the loop to stop (rclpy's own handlers raise wherever the signal lands, and
-    a second one, as a terminal and ``timeout`` both send on Ctrl-C, then escaped as a traceback)."""
+    a second one, as a terminal and ``timeout`` both send on Ctrl-C, then escaped as a traceback).  The first one
+    that comes while the node is still being made (loading a policy, waiting for another process's solve) ends
+    the making there and the node exits 0: a launcher stopping a run that failed at start is not kept waiting.
+    A node that raises exits 1 with its traceback, at once (see below)."""
     from rclpy.signals import SignalHandlerOptions
 
     try:
@@ -360,14 +369,26 @@ def run(make: Callable[[], Node], argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_CODES["error"]
     stop: list[int] = []
+    making = [True]
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop.append(signum)
+        if making[0]:
+            making[0] = False  # once: a second signal only asks, and cannot escape from the unwinding
+            raise _StoppedWhileMaking
+
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # a closed terminal too: a clean stop, bag closed
-        signal.signal(sig, lambda signum, _frame: stop.append(signum))
+        signal.signal(sig, on_signal)
     if os.environ.get("LCS_LAUNCHER_PID", "").isdigit():  # started by run_scenario.sh: end with it, killed or not
         die_with_parent(signal.SIGTERM, int(os.environ["LCS_LAUNCHER_PID"]))
     code = 0
     node = None
+    crashed = False
     try:
-        node = make()
+        try:
+            node = make()
+        finally:
+            making[0] = False
         ex = executor()
         ex.add_node(node)
         while not stop and rclpy.ok() and getattr(node, "exit_code", None) is None:
@@ -379,14 +400,21 @@ def run(make: Callable[[], Node], argv: list[str] | None = None) -> int:
     except StartupError as exc:
         print(f"error: {exc}", file=sys.stderr)
         code = EXIT_CODES["error"]
-    except ExternalShutdownException:
+    except (ExternalShutdownException, _StoppedWhileMaking):
         code = getattr(node, "exit_code", None) or 0
+    except Exception:  # a crash: its traceback, then the exit below
+        traceback.print_exc()
+        crashed = True
     finally:
         if node is not None:
             node.destroy_node()  # it may still find a fault (a recorder whose disk is full as it closes the bag)
             code = getattr(node, "exit_code", None) or code
         if rclpy.ok():
             rclpy.try_shutdown()
+    if crashed:  # exit 1 (as for any uncaught exception) at once: the interpreter's teardown of what the node had
+        sys.stdout.flush()  # built (a DDS participant's threads) took seconds under load, and the launcher's
+        sys.stderr.flush()  # fault bounds count from the crash
+        os._exit(1)
     return code
 
 
