@@ -13,12 +13,17 @@ import rclpy
 from conftest import REPO
 
 SCRIPT = REPO / "ros2_ws" / "launch" / "run_scenario.sh"
-_domain = [int(os.environ.get("ROS_DOMAIN_ID", "100")) % 50 + 120]
+#: each ros_env() gets the next of 100 ROS domains (120-219), in a cycle that starts where this session's
+#: ROS_DOMAIN_ID points.  They used to count up without end and passed 232 late in a long `make test` (how late
+#: depended on that ROS_DOMAIN_ID): the script then refused every run, and Fast DDS ends a process whose domain
+#: has no ports, exit 1 without an exception, which took pytest with it when a test's own node joined one.
+DOMAINS = range(120, 220)
+_domain = [int(os.environ.get("ROS_DOMAIN_ID", "100")) % len(DOMAINS)]
 
 
 def ros_env() -> dict[str, str]:
-    _domain[0] += 1
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(_domain[0]))
+    _domain[0] = (_domain[0] + 1) % len(DOMAINS)
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(DOMAINS[_domain[0]]))
     env["PATH"] = f"{Path(sys.executable).parent}:{env['PATH']}"
     return env
 

@@ -245,6 +245,14 @@ def test_two_hosts_over_a_veth(tmp_path, two_hosts):
         assert not left, _sh("ps", "-ww", "-o", "pid,args", "-p", ",".join(left)).stdout
 
 
+def test_the_tests_ros_domains_stay_in_the_ros_range():
+    """ros_env() over a suite's worth of runs and more: every domain in [0, 232] (beyond, Fast DDS ends the
+    process that joins it, pytest included), and a run's domain differs from the 99 before it."""
+    domains = [int(ros_env()["ROS_DOMAIN_ID"]) for _ in range(1000)]
+    assert all(0 <= d <= 232 for d in domains)
+    assert all(len(set(domains[i:i + 100])) == 100 for i in range(len(domains) - 100))
+
+
 @pytest.mark.parametrize("node, sig", [("scenario_supervisor", signal.SIGTERM), ("sim_clock", signal.SIGTERM)])
 def test_a_dying_supervisor_or_clock_is_a_fault_not_a_success(tmp_path, node, sig):
     """SIGTERM (a clean exit, code 0) to scenario_supervisor or sim_clock mid-run: the script ends with exit
