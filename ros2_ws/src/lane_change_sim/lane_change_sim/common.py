@@ -6,6 +6,7 @@ twist in the vehicle frame ``<ns>/base_link`` as REP-105 asks.
 """
 from __future__ import annotations
 
+import atexit
 import json
 import math
 import os
@@ -412,8 +413,11 @@ def run(make: Callable[[], Node], argv: list[str] | None = None) -> int:
         if rclpy.ok():
             rclpy.try_shutdown()
     if crashed:  # exit 1 (as for any uncaught exception) at once: the interpreter's teardown of what the node had
-        sys.stdout.flush()  # built (a DDS participant's threads) took seconds under load, and the launcher's
-        sys.stderr.flush()  # fault bounds count from the crash
+        # built (a DDS participant's threads) took seconds under load, and the launcher's fault bounds count from
+        # the crash; the exit handlers still run (teleop_keyboard's puts the terminal back)
+        atexit._run_exitfuncs()
+        sys.stdout.flush()
+        sys.stderr.flush()
         os._exit(1)
     return code
 
