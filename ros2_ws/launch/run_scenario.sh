@@ -457,7 +457,7 @@ fi
 # the observers close their output by themselves at the end of the run: give them 5 s together (none after a
 # fault this script judged), then stop them all at once and give them 5 s more together (each closes its output
 # on SIGTERM; woken first, should it be stopped); one that had to be stopped missed the end of the run
-alive_of() { local i; for i in "$@"; do kill -0 "${PIDS[$i]}" 2>/dev/null && echo "$i"; done; }
+alive_of() { local i; for i in "$@"; do [ "${PIDS[$i]}" != 0 ] && kill -0 "${PIDS[$i]}" 2>/dev/null && echo "$i"; done; }  # (kill 0: the group)
 obs=(); for i in "${!PIDS[@]}"; do is_observer "${NAMES[$i]}" && [ "${PIDS[$i]}" != 0 ] && obs+=("$i"); done
 rec_rc=""  # the recorder's exit status (one that ended already: as the loop above saw it)
 for i in "${!NAMES[@]}"; do [ "${NAMES[$i]}" = mcap_recorder ] && [ "${PIDS[$i]}" = 0 ] && rec_rc=${rec_died:-0}; done
