@@ -457,6 +457,50 @@ def test_a_recorder_killed_at_any_write_leaves_every_flushed_message(tmp_path):
     assert got == sent and not contents.truncated  # the last state: the closed bag
 
 
+class _FullDisk(_KillPoints):
+    """A raw file whose disk fills up once ``full`` is set: every write then fails with ENOSPC."""
+
+    full = False
+
+    def write(self, data) -> int:
+        if self.full:
+            import errno
+
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return super().write(data)
+
+
+def test_a_disk_that_stays_full_while_the_bag_rolls_back_leaves_it_readable(tmp_path):
+    """The space a full disk's roll-back frees can be gone before the last seal's end is written back: the
+    writer still refuses every later write with one DiskFullError that says so, closes without a traceback,
+    and the file reads (cut short) with every message flushed before the disk filled."""
+    from policy_tools.data.bag import BagContents, read_bag, typestore
+    from sim_bridge.recording.bag_writer import BagWriter, DiskFullError
+
+    ts = typestore()
+    String = ts.types["std_msgs/msg/String"]
+    w = BagWriter(tmp_path / "bag", chunk_size=1024)
+    disk = _FullDisk(w._file._f, w.path, 1 << 20, lambda: 0)
+    w._file._f = disk
+    w.add_topic("/notes", "std_msgs/msg/String")
+    sent = [bytes(ts.serialize_cdr(String(data=f"note {i}"), "std_msgs/msg/String")) for i in range(60)]
+    for i, data in enumerate(sent[:40]):
+        w.write("/notes", i * 50_000_000, data)
+    w.flush()
+    disk.full = True
+    for i, data in enumerate(sent[40:], 40):
+        try:
+            w.write("/notes", i * 50_000_000, data)
+        except DiskFullError:
+            pass
+    with pytest.raises(DiskFullError, match="ends without its index"):
+        w.flush()
+    w.close()
+    contents = BagContents()
+    got = [m.data for m in read_bag(w.path, None, contents)]
+    assert got == sent[:40] and contents.truncated
+
+
 # ---- numbers: one check (policy_tools.values) for options, config fields, node parameters and the environment:
 # finite, of its kind, in its range; the message names the option or field, the file, the value and the range ----
 

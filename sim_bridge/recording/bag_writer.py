@@ -268,10 +268,14 @@ class BagWriter:
         except OSError as exc:
             if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
                 raise
-            self._file.roll_back()
             upto = "nothing" if self.flushed_ns is None else f"the run up to t = {(self.flushed_ns - (self.start_ns or 0)) * 1e-9:.2f} s"
+            try:
+                self._file.roll_back()
+                state = "is readable as it is"
+            except OSError:  # the space freed was taken before the last seal's end went back: the file stops
+                state = "ends without its index (readable up to its last complete record; bag_tools reindex completes it)"
             self.failed = DiskFullError(exc.errno, f"{self.path}: no space left on the disk {mount_point(self.path)} "
-                                                   f"({exc.strerror}); the bag holds {upto} and is readable as it is")
+                                                   f"({exc.strerror}); the bag holds {upto} and {state}")
             raise self.failed from None
 
     def _seal(self) -> None:

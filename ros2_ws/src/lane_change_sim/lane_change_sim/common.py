@@ -278,9 +278,13 @@ class GettingReady:
     def update(self, progress: str) -> None:
         self.progress = progress
 
-    def done(self) -> None:
+    def stop(self) -> None:
+        """Stop repeating 'preparing' (the preparation failed or was stopped: no 'ready')."""
         self._stop.set()
         self._thread.join()
+
+    def done(self) -> None:
+        self.stop()
         self.progress = "done"
         self.pub.publish(self._status("ready"))
 
@@ -353,7 +357,7 @@ class _StoppedWhileMaking(BaseException):
     making swallows it)."""
 
 
-def run(make: Callable[[], Node], argv: list[str] | None = None) -> int:
+def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_making: bool = True) -> int:
     """rclpy main: spin until Ctrl-C, SIGTERM, SIGHUP or the node asks to stop; returns the node's exit code.
     A node started by run_scenario.sh (``LCS_LAUNCHER_PID``) gets SIGTERM when the script dies, however it died.
 
@@ -361,7 +365,9 @@ def run(make: Callable[[], Node], argv: list[str] | None = None) -> int:
     a second one, as a terminal and ``timeout`` both send on Ctrl-C, then escaped as a traceback).  The first one
     that comes while the node is still being made (loading a policy, waiting for another process's solve) ends
     the making there and the node exits 0: a launcher stopping a run that failed at start is not kept waiting.
-    A node that raises exits 1 with its traceback, at once (see below)."""
+    ``stop_while_making=False`` (the recorder, the Rerun bridge: their making opens their output, which only
+    a made node closes) lets the making finish first, as every signal does later.  A node that raises exits 1
+    with its traceback, at once (see below)."""
     from rclpy.signals import SignalHandlerOptions
 
     try:
@@ -370,7 +376,7 @@ def run(make: Callable[[], Node], argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_CODES["error"]
     stop: list[int] = []
-    making = [True]
+    making = [stop_while_making]
 
     def on_signal(signum: int, _frame: Any) -> None:
         stop.append(signum)

@@ -184,8 +184,10 @@ class SdpDriverNode(DriverNode):
             log.info(f"solving {what}: {ready.progress}")
         try:
             path = self._resolve(spec, progress)
-        finally:
-            ready.done()
+        except BaseException:  # failed, or stopped (a signal while the node is being made): not 'ready'
+            ready.stop()
+            raise
+        ready.done()
         log.warning(f"solved {what}: {path}")
         return path
 

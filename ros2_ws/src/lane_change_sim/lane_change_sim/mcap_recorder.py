@@ -169,7 +169,7 @@ class McapRecorder(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run(McapRecorder, argv)
+    return run(McapRecorder, argv, stop_while_making=False)  # a made recorder closes the bag it opened
 
 
 if __name__ == "__main__":

@@ -81,7 +81,7 @@ class RerunBridge(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run(RerunBridge, argv)
+    return run(RerunBridge, argv, stop_while_making=False)  # a made bridge closes its recording
 
 
 if __name__ == "__main__":
