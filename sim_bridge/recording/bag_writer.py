@@ -178,8 +178,7 @@ class _SealedFile:
             self._f.truncate(0)
             return
         self._pos = self._sealed_at
-        self._f.truncate(self._sealed_at)
-        self.seal(self._end)
+        self.seal(self._end)  # (it truncates there first)
 
     def close(self) -> None:
         self._f.truncate(self._f.tell())  # nothing after the file's own end
