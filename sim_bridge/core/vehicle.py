@@ -11,6 +11,7 @@
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, replace
 
@@ -54,17 +55,29 @@ class PointMass:
         return self.state
 
 
+@functools.cache
+def _bmw_320i():
+    """The BMW 320i parameter set (``parameters_vehicle2``), read once per process: each read parses its YAML
+    file (50 ms, more than a whole point-mass run), and the models only read the values."""
+    from vehiclemodels.parameters_vehicle2 import parameters_vehicle2
+
+    return parameters_vehicle2()
+
+
 class SingleTrack:
     """commonroad-vehicle-models KS/ST single-track vehicle with a low-level controller (see module doc)."""
 
     def __init__(self, state: VehicleState, model: str = "ks", tau_s: float = 0.2, brake_max: float = 8.0,
                  k_heading: float = 2.5, k_steer: float = 8.0, substeps: int = 5) -> None:
-        from vehiclemodels.parameters_vehicle2 import parameters_vehicle2
-
         if model not in ("ks", "st"):
             raise ValueError(f"single-track model must be 'ks' or 'st', got {model!r}")
+        if model == "ks":
+            from vehiclemodels.vehicle_dynamics_ks import vehicle_dynamics_ks as dynamics
+        else:
+            from vehiclemodels.vehicle_dynamics_st import vehicle_dynamics_st as dynamics
+        self._dynamics = dynamics
         self.name = model
-        self.p = parameters_vehicle2()
+        self.p = _bmw_320i()
         self.wheelbase = self.p.a + self.p.b
         self.tau_s, self.brake_max = tau_s, brake_max
         self.k_heading, self.k_steer, self.substeps = k_heading, k_steer, substeps
@@ -75,13 +88,6 @@ class SingleTrack:
         self.a_long = 0.0
         self.vy_ref = state.vy
         self.state = replace(state, yaw=yaw)
-
-    def _f(self, x, u):
-        if self.name == "ks":
-            from vehiclemodels.vehicle_dynamics_ks import vehicle_dynamics_ks as f
-        else:
-            from vehiclemodels.vehicle_dynamics_st import vehicle_dynamics_st as f
-        return f(x, u, self.p)
 
     def step(self, ax: float, ay: float, dt: float) -> VehicleState:
         p = self.p
@@ -99,10 +105,11 @@ class SingleTrack:
             steer_rate = min(max(self.k_steer * (steer_ref - self.x[2]), p.steering.v_min), p.steering.v_max)
             a = self.a_long if self.x[3] > 0 or self.a_long > 0 else 0.0
             u = [steer_rate, a]
-            k1 = self._f(self.x, u)
-            k2 = self._f([xi + 0.5 * h * ki for xi, ki in zip(self.x, k1)], u)
-            k3 = self._f([xi + 0.5 * h * ki for xi, ki in zip(self.x, k2)], u)
-            k4 = self._f([xi + h * ki for xi, ki in zip(self.x, k3)], u)
+            f = self._dynamics
+            k1 = f(self.x, u, p)
+            k2 = f([xi + 0.5 * h * ki for xi, ki in zip(self.x, k1)], u, p)
+            k3 = f([xi + 0.5 * h * ki for xi, ki in zip(self.x, k2)], u, p)
+            k4 = f([xi + h * ki for xi, ki in zip(self.x, k3)], u, p)
             self.x = [xi + h / 6 * (a1 + 2 * a2 + 2 * a3 + a4) for xi, a1, a2, a3, a4 in zip(self.x, k1, k2, k3, k4)]
             self.x[3] = max(self.x[3], 0.0)
         v, yaw = self.x[3], self.x[4]
