@@ -304,3 +304,49 @@ def test_a_second_run_on_the_same_domain_is_refused(tmp_path):
     core = run_one("sdp", "sdp", 7, ScenarioConfig())
     assert alone["final"]["lcv"]["x"] == pytest.approx(core["final"]["lcv"]["x"], abs=1e-9)
     assert not node_processes()
+
+
+def test_a_node_joins_the_domain_only_once_the_clocks_check_is_done(tmp_path):
+    """A node started with ``LCS_START_AFTER`` (as run_scenario.sh starts the run's nodes beside the clock) does not
+    appear in the ROS graph while that file is missing, appears once it is there, and a SIGTERM while it waits ends
+    it at once with exit 0 (the recorder too, whose making is otherwise not interrupted), having made nothing."""
+    from ros_helpers import Spinning
+
+    env = ros_env()
+    gate = tmp_path / ".domain_checked"
+    env["LCS_START_AFTER"] = str(gate)
+    bin_dir = Path(sys.executable).parent
+    vehicle = subprocess.Popen([bin_dir / "vehicle_dynamics", "--ros-args", "-r", "__ns:=/lkv"], env=env,
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    recorder = subprocess.Popen([bin_dir / "mcap_recorder", "--ros-args", "-p", f"out:={tmp_path / 'bag'}"], env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    watch = Spinning()
+    watch._start("gate_watch", int(env["ROS_DOMAIN_ID"]))
+    watch._spin_in_background()
+    try:
+        def names() -> set[str]:
+            return {f"{ns.rstrip('/')}/{n}" for n, ns in watch.node.get_node_names_and_namespaces()}
+
+        t_end = time.monotonic() + 4.0  # discovery on this machine takes well under a second
+        while time.monotonic() < t_end:
+            assert not names() & {"/lkv/vehicle_dynamics", "/mcap_recorder"}, names()
+            time.sleep(0.1)
+        assert vehicle.poll() is None and recorder.poll() is None
+        recorder.send_signal(signal.SIGTERM)
+        assert recorder.wait(timeout=5) == 0, recorder.stdout.read()
+        assert not (tmp_path / "bag").exists()  # stopped at the gate: no output opened
+        gate.touch()
+        t_end = time.monotonic() + 30.0
+        while "/lkv/vehicle_dynamics" not in names() and time.monotonic() < t_end:
+            time.sleep(0.1)
+        assert "/lkv/vehicle_dynamics" in names(), names()
+        vehicle.send_signal(signal.SIGTERM)
+        assert vehicle.wait(timeout=10) == 0
+        out = vehicle.stdout.read() + recorder.stdout.read()
+        assert "Traceback" not in out, out
+    finally:
+        watch.close()
+        for p in (vehicle, recorder):
+            if p.poll() is None:
+                p.kill()
+                p.wait()

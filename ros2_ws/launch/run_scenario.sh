@@ -284,7 +284,7 @@ if [ ${#PREPARE[@]} -gt 0 ]; then
   "$tools" prepare "${PREPARE[@]}" >"$OUT/logs/prepare.log" || {
     echo "run_scenario.sh: the SDP policies are not usable (policy-tools prepare ${PREPARE[*]}: see above)" >&2; exit 2; }
 fi
-if want core; then  # the clock first: it makes sure no other run uses this ROS domain before anything else starts
+if want core; then  # the clock first: it makes sure no other run uses this ROS domain before anything else joins it
   AWAIT=""
   [ $RECORD = 1 ] && AWAIT=mcap_recorder
   [ -n "$RERUN" ] && AWAIT="${AWAIT:+$AWAIT,}rerun_bridge"
@@ -293,21 +293,9 @@ if want core; then  # the clock first: it makes sure no other run uses this ROS 
     -p "hold_start_s:=$START_DELAY" -p "stats_file:=$OUT/clock_stats.json" -p "human:='$HUMAN'" \
     -p "await_observers:='$AWAIT'" -p "ready_file:=$OUT/logs/.domain_checked" -p "fault_file:=$OUT/logs/clock_fault.json" \
     -p "moving_file:=$OUT/logs/.moving"
-  for _ in $(seq 1 150); do
-    [ -e "$OUT/logs/.domain_checked" ] && break
-    if ! kill -0 "${PIDS[-1]}" 2>/dev/null; then
-      wait "${PIDS[-1]}"; rc=$?
-      if [ $rc = 2 ]; then
-        echo "run_scenario.sh: sim_clock could not start:" >&2
-        grep -hiE "error|exception" "$OUT/logs/sim_clock.log" | tail -n 3 >&2
-      else
-        fault_summary /sim_clock "/sim_clock stopped before the run started ($(exit_text $rc)) $(last_error sim_clock)"
-        rc=20
-      fi
-      stop_all; exit $rc
-    fi
-    sleep 0.1
-  done
+  CLOCK_PID=${PIDS[-1]}
+  # the other nodes start meanwhile and do their imports, but join the domain only once the clock has checked it
+  export LCS_START_AFTER="$OUT/logs/.domain_checked"
 fi
 RUN_TOPICS=/clock,/run/status,/run/initial_conditions,/lkv/odom,/lcv/odom,/lkv/accel,/lcv/accel,/lkv/cmd,/lcv/cmd
 [ -n "$SCENE" ] && RUN_TOPICS="$RUN_TOPICS,/traffic/vehicles,/traffic/status"
@@ -358,6 +346,23 @@ for role in lkv lcv; do
     start "$role-${kind}_driver" "${kind}_driver" "${dargs[@]}"
   fi
 done
+if want core; then  # the clock's domain check: a run refused there stops the nodes that wait for it
+  for _ in $(seq 1 300); do
+    [ -e "$OUT/logs/.domain_checked" ] && break
+    if ! kill -0 "$CLOCK_PID" 2>/dev/null; then
+      wait "$CLOCK_PID"; rc=$?
+      if [ $rc = 2 ]; then
+        echo "run_scenario.sh: sim_clock could not start:" >&2
+        grep -hiE "error|exception" "$OUT/logs/sim_clock.log" | tail -n 3 >&2
+      else
+        fault_summary /sim_clock "/sim_clock stopped before the run started ($(exit_text $rc)) $(last_error sim_clock)"
+        rc=20
+      fi
+      stop_all; exit $rc
+    fi
+    sleep 0.05
+  done
+fi
 
 # wait for the run to end: the supervisor (or, with --only, every node started here) exits
 status=""; waiting_since=$SECONDS; said=0

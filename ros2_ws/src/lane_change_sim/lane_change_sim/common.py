@@ -357,14 +357,28 @@ class _StoppedWhileMaking(BaseException):
     making swallows it)."""
 
 
+#: run_scenario.sh starts the nodes of the core host together with the clock and names here the file the clock
+#: creates once it has made sure that no other run uses the ROS domain: each node does its imports meanwhile, and
+#: joins the domain (makes its node) only once the file is there
+START_AFTER_ENV = "LCS_START_AFTER"
+
+
+def _await_domain_check(stop: list[int]) -> None:
+    """Wait until the file named by ``$LCS_START_AFTER`` exists (no wait without it), or a signal came."""
+    gate = os.environ.get(START_AFTER_ENV, "")
+    while gate and not stop and not os.path.exists(gate):
+        time.sleep(0.02)
+
+
 def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_making: bool = True) -> int:
     """rclpy main: spin until Ctrl-C, SIGTERM, SIGHUP or the node asks to stop; returns the node's exit code.
     A node started by run_scenario.sh (``LCS_LAUNCHER_PID``) gets SIGTERM when the script dies, however it died.
 
     SIGINT, SIGTERM and SIGHUP only ask the loop to stop (rclpy's own handlers raise wherever the signal lands, and
     a second one, as a terminal and ``timeout`` both send on Ctrl-C, then escaped as a traceback).  The first one
-    that comes while the node is still being made (loading a policy, waiting for another process's solve) ends
-    the making there and the node exits 0: a launcher stopping a run that failed at start is not kept waiting.
+    that comes while the node is still being made (waiting for the clock's domain check, ``LCS_START_AFTER``;
+    loading a policy; waiting for another process's solve) ends the making there and the node exits 0: a
+    launcher stopping a run that failed at start is not kept waiting.
     ``stop_while_making=False`` (the recorder, the Rerun bridge: their making opens their output, which only
     a made node closes) lets the making finish first, as every signal does later.  A node that raises exits 1
     with its traceback, at once (see below)."""
@@ -393,17 +407,19 @@ def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_maki
     crashed = False
     try:
         try:
-            node = make()
+            _await_domain_check(stop)
+            node = None if stop else make()
         finally:
             making[0] = False
-        ex = executor()
-        ex.add_node(node)
-        while not stop and rclpy.ok() and getattr(node, "exit_code", None) is None:
-            ex.spin_once(timeout_sec=0.1)
-        code = getattr(node, "exit_code", None) or 0
-        linger = time.monotonic() + 0.3  # let the last messages (the final status) reach their readers
-        while not stop and rclpy.ok() and time.monotonic() < linger:
-            ex.spin_once(timeout_sec=0.05)
+        if node is not None:
+            ex = executor()
+            ex.add_node(node)
+            while not stop and rclpy.ok() and getattr(node, "exit_code", None) is None:
+                ex.spin_once(timeout_sec=0.1)
+            code = getattr(node, "exit_code", None) or 0
+            linger = time.monotonic() + 0.3  # let the last messages (the final status) reach their readers
+            while not stop and rclpy.ok() and time.monotonic() < linger:
+                ex.spin_once(timeout_sec=0.05)
     except StartupError as exc:
         print(f"error: {exc}", file=sys.stderr)
         code = EXIT_CODES["error"]
