@@ -85,6 +85,13 @@ def _query(lo, step, n, state, table, action_values, linear, out):
     return clamped
 
 
+def load_lookup() -> None:
+    """Load the compiled look-up from numba's cache (compile it, on first use) before any policy is at hand: a
+    driver node does this before it joins the ROS domain.  The arguments have the types ``Policy`` passes."""
+    _query(np.zeros(5), np.ones(5), np.ones(5, np.int64), np.zeros(5), np.zeros((1,) * 5, np.int32), np.zeros((1, 1)),
+           True, np.zeros(1))
+
+
 class Policy:
     """A solved SDP policy: the action table on the MDP grid, its value function and settings."""
 

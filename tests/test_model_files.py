@@ -151,6 +151,19 @@ def test_lookup_nearest_linear_and_clamping():
         p.action([0, 0, 0])
 
 
+def test_the_lookup_loaded_before_a_policy_is_the_one_a_loaded_policy_uses(policy_file):
+    """An SDP driver node loads the compiled look-up before it knows its policy (policy.load_lookup, before it
+    joins the ROS domain): that must be the overload a policy read from its file calls, not a second one."""
+    from policy_tools.policy import _query, load_lookup, load_policy
+
+    load_lookup()
+    p = load_policy(policy_file[0], "linear")
+    p.action([0.0, 2.0, 0.0, 0.0, 0.0])
+    p.lookup = "nearest"
+    p.actions([[0.0, 2.0, 0.0, 0.0, 0.0]])
+    assert len(_query.signatures) == 1, _query.signatures
+
+
 def test_a_non_finite_state_is_refused_not_looked_up(policy_file):
     _, p = policy_file
     for mode in ("nearest", "linear"):

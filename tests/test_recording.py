@@ -123,6 +123,15 @@ def test_two_independent_readers_agree_with_the_run(recorded):
     assert not node_processes()
 
 
+def test_the_recorder_loads_every_type_of_a_run_before_it_joins(recorded):
+    """The recorder loads the run's message types (classes, type support, schemas) before it joins the domain
+    (mcap_recorder.RUN_TYPES): every type in a recorded run is one of them."""
+    from lane_change_sim.mcap_recorder import RUN_TYPES
+
+    conns, _ = _rosbags_read(recorded)
+    assert {c.msgtype for c in conns.values()} <= set(RUN_TYPES)
+
+
 def test_killed_recorder_leaves_a_readable_bag(tmp_path):
     from policy_tools.data.bag import BagContents, read_bag
 

@@ -241,6 +241,12 @@ def _kernels():
     return gt_kernels
 
 
+def load_gt_kernels() -> None:
+    """Load the game's compiled kernels now rather than with the first :class:`GtDriver` (a node does this before
+    it joins the ROS domain)."""
+    _kernels()
+
+
 @lru_cache(maxsize=16)
 def _game(accels: tuple[float, ...], follower: tuple[float, ...]) -> tuple[np.ndarray, ...]:
     """The leader's and the follower's candidates, each with one more entry for 'now', and the follower's effort

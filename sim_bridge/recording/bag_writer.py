@@ -45,6 +45,7 @@ def qos_profile(reliable: bool = True, transient_local: bool = False, depth: int
             "avoid_ros_namespace_conventions": False}
 
 
+@lru_cache(maxsize=None)
 def msgdef(msgtype: str) -> str:
     """The ros2msg schema text of ``msgtype`` (with its dependencies), from the type store or the
     ``share/<pkg>/msg/*.msg`` files of the installed ROS packages."""

@@ -370,9 +370,14 @@ def _await_domain_check(stop: list[int]) -> None:
         time.sleep(0.02)
 
 
-def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_making: bool = True) -> int:
+def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_making: bool = True,
+        before_joining: Callable[[], None] | None = None) -> int:
     """rclpy main: spin until Ctrl-C, SIGTERM, SIGHUP or the node asks to stop; returns the node's exit code.
     A node started by run_scenario.sh (``LCS_LAUNCHER_PID``) gets SIGTERM when the script dies, however it died.
+
+    ``before_joining`` is the part of the making that needs neither the node nor its parameters (imports, compiled
+    kernels loaded from numba's cache, message schemas): it runs first, while the clock checks the domain, so that
+    the making after the check (the critical path of a run's start) is short.
 
     SIGINT, SIGTERM and SIGHUP only ask the loop to stop (rclpy's own handlers raise wherever the signal lands, and
     a second one, as a terminal and ``timeout`` both send on Ctrl-C, then escaped as a traceback).  The first one
@@ -407,6 +412,8 @@ def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_maki
     crashed = False
     try:
         try:
+            if before_joining is not None:
+                before_joining()
             _await_domain_check(stop)
             node = None if stop else make()
         finally:

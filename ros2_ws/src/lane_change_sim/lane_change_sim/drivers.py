@@ -20,7 +20,16 @@ from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from std_msgs.msg import String
 
-from sim_bridge.core.drivers import Command, GtDriver, GtParams, IdmDriver, IdmParams, Observation, SdpDriver
+from sim_bridge.core.drivers import (
+    Command,
+    GtDriver,
+    GtParams,
+    IdmDriver,
+    IdmParams,
+    Observation,
+    SdpDriver,
+    load_gt_kernels,
+)
 from sim_bridge.core.scenario import ScenarioConfig, Sensor, check_steps
 from sim_bridge.core.scene_run import SceneConfig, bounded
 from sim_bridge.core.traffic import Body
@@ -242,8 +251,17 @@ class PeerDriverNode(DriverNode):
         return driver
 
 
+def _load_sdp_code() -> None:
+    """What every SDP driver loads before it knows its policy: policy_tools (numba) and the compiled look-up
+    (0.8 s and 0.6-0.9 s of a 2-2.5 s making, measured in a run)."""
+    from policy_tools import policies, zoo  # noqa: F401  (make_driver's imports)
+    from policy_tools.policy import load_lookup
+
+    load_lookup()
+
+
 def sdp_main(argv: list[str] | None = None) -> int:
-    return run(SdpDriverNode, argv)
+    return run(SdpDriverNode, argv, before_joining=_load_sdp_code)
 
 
 def idm_main(argv: list[str] | None = None) -> int:
@@ -251,7 +269,7 @@ def idm_main(argv: list[str] | None = None) -> int:
 
 
 def gt_main(argv: list[str] | None = None) -> int:
-    return run(GtDriverNode, argv)
+    return run(GtDriverNode, argv, before_joining=load_gt_kernels)
 
 
 def peer_main(argv: list[str] | None = None) -> int:

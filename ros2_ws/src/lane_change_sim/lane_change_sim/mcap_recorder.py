@@ -29,8 +29,9 @@ from rclpy.clock import Clock as RclClock
 from rclpy.clock import ClockType
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.type_support import check_for_type_support
 
-from sim_bridge.recording.bag_writer import BagWriter, DiskFullError, header_stamp_ns, qos_profile
+from sim_bridge.recording.bag_writer import BagWriter, DiskFullError, header_stamp_ns, msgdef, qos_profile
 
 from .common import StartupError, declare, report_ready, run, stop_on_run_end
 
@@ -40,9 +41,25 @@ DISK_FULL = 28
 METADATA_TOPICS = {"/run/initial_conditions": "run", "/lkv/driver_info": "lkv_driver", "/lcv/driver_info": "lcv_driver"}
 
 
+#: the message types of a lane-change run: their classes, C type support and bag schemas are loaded before the
+#: recorder joins the domain (0.9 s of its 1.3 s making, measured in a run); other types load as they are found
+RUN_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/AccelStamped", "diagnostic_msgs/msg/DiagnosticArray",
+             "rosgraph_msgs/msg/Clock", "std_msgs/msg/String", "visualization_msgs/msg/MarkerArray")
+
+
 def message_class(msgtype: str):
     pkg, _, name = msgtype.split("/")
     return getattr(importlib.import_module(f"{pkg}.msg"), name)
+
+
+def _load_run_types() -> None:
+    for msgtype in RUN_TYPES:
+        try:
+            check_for_type_support(message_class(msgtype))
+            msgdef(msgtype)
+            header_stamp_ns(msgtype, b"")  # whether the type is stamped, looked up once
+        except (ImportError, AttributeError, KeyError):
+            continue  # not installed: _discover says so if a run publishes it
 
 
 class McapRecorder(Node):
@@ -169,7 +186,8 @@ class McapRecorder(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run(McapRecorder, argv, stop_while_making=False)  # a made recorder closes the bag it opened
+    # a made recorder closes the bag it opened
+    return run(McapRecorder, argv, stop_while_making=False, before_joining=_load_run_types)
 
 
 if __name__ == "__main__":

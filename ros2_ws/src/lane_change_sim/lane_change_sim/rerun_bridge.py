@@ -80,8 +80,15 @@ class RerunBridge(Node):
         super().destroy_node()
 
 
+def _load_rerun() -> None:
+    """The Rerun SDK (1-3 s of imports on this machine), loaded before the bridge joins the domain."""
+    import rerun  # noqa: F401
+    import rerun.blueprint  # noqa: F401
+
+
 def main(argv: list[str] | None = None) -> int:
-    return run(RerunBridge, argv, stop_while_making=False)  # a made bridge closes its recording
+    # a made bridge closes its recording
+    return run(RerunBridge, argv, stop_while_making=False, before_joining=_load_rerun)
 
 
 if __name__ == "__main__":
