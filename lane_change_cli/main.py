@@ -195,7 +195,6 @@ def _prepare_items(items: list[str]) -> list[tuple[str, str]]:
 def _cmd_prepare(a: argparse.Namespace) -> int:
     from policy_tools.cache import writable
     from policy_tools.policies import resolve_policy, unsolved_policy
-    from policy_tools.policy import load_policy
 
     for role, spec in _prepare_items(a.items):
         what = f"the {role.upper()} policy" + (f" {spec!r}" if spec else " (default)")
@@ -206,6 +205,8 @@ def _cmd_prepare(a: argparse.Namespace) -> int:
                   "(about 10-30 s on 2 cores, once)", file=sys.stderr, flush=True)
         path = resolve_policy(role, spec, progress=not a.quiet)
         if pending is None and spec:  # a file or a zoo's: usable by this role's driver? (a driver checks it again)
+            from policy_tools.policy import load_policy  # numba (0.5 s): not for the default policies
+
             policy = load_policy(path)
             if policy.role != role:
                 raise ValueError(f"{role}={spec}: {path} is an {policy.role.upper()} policy, but it is given for the "

@@ -12,11 +12,14 @@ from .tpm import TPM
 # the zoo is imported where used: it loads numba (0.3-0.9 s), which a node resolving a default policy never needs
 
 
+def is_selector(spec: str) -> bool:
+    """Whether a policy option names a zoo's policy (``ZOO@key=value``)."""
+    return "@" in spec and not spec.endswith(".npz")
+
+
 def unsolved_policy(role: str, spec: str) -> Path | None:
     """The cache file that :func:`resolve_policy` would first have to solve for ``spec``, or None when the
     policy is ready (a file, a zoo selector or a default character already solved)."""
-    from .zoo import is_selector
-
     if spec.endswith(".npz") or is_selector(spec):
         return None
     out = default_policy_file(role, spec)
@@ -26,11 +29,11 @@ def unsolved_policy(role: str, spec: str) -> Path | None:
 def resolve_policy(role: str, spec: str, progress: bool = False, on_iteration: OnIteration | None = None) -> Path:
     """A policy file from a driver's policy option: a ``.npz`` file, a zoo selector ``ZOO@key=value`` or
     a default character ('' neutral, 'aggressive', 'conservative', 'calibrated'; solved and cached on first use)."""
-    from .zoo import is_selector, select
-
     if spec.endswith(".npz"):
         return Path(spec)
     if is_selector(spec):
+        from .zoo import select
+
         return select(spec, role)
     return default_policy(role, spec, progress, on_iteration)
 

@@ -152,10 +152,6 @@ def is_zoo_folder(folder: Path) -> bool:
     return all(_ZOO_FILE.fullmatch(p.name) and p.is_file() for p in folder.iterdir())
 
 
-def is_selector(spec: str) -> bool:
-    return "@" in spec and not spec.endswith(".npz")
-
-
 def select(spec: str, role: str) -> Path:
     """The policy file named by ``ZOO@key=value[,key=value]`` for ``role``."""
     folder, _, query = spec.partition("@")

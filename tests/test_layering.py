@@ -4,7 +4,12 @@ two modules import each other (directly or round a longer circle), read from the
 from __future__ import annotations
 
 import ast
+import os
+import subprocess
+import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 #: bottom to top: the data-to-policy tools, the simulation core and its adapters, the command line, the ROS nodes
@@ -105,3 +110,29 @@ def test_the_checker_finds_an_upward_import_and_a_circle():
     assert upward_imports(g) == ["policy_tools.a imports sim_bridge.b"]
     assert circles(g) == [["policy_tools.a", "sim_bridge.b"]]
     assert len(graph()) > 40  # the real tree is read (every package found)
+
+
+def test_a_runs_start_imports_no_numba_where_nothing_is_compiled(tmp_path):
+    """numba's import costs 0.3-0.9 s on this machine: the launcher's `policy-tools prepare` of policies already
+    solved (before the clock starts) and the modules of the nodes (before any joins the domain) do without it;
+    an SDP or GT driver loads it before it joins (``before_joining``).  Checked in a fresh interpreter, with the
+    default policies' cache files present (solving would need numba)."""
+    pytest.importorskip("rclpy", reason="ROS 2 (rclpy) is not installed")
+    code = """
+import sys
+from policy_tools.policies import default_policy_file
+for role in ("lkv", "lcv"):
+    f = default_policy_file(role, "")
+    f.parent.mkdir(parents=True, exist_ok=True)
+    f.touch()
+from lane_change_cli.main import main
+assert main(["prepare", "--quiet"]) == 0
+print("prepare", "numba" in sys.modules)
+import lane_change_sim.drivers, lane_change_sim.mcap_recorder, lane_change_sim.rerun_bridge
+import lane_change_sim.scenario_supervisor, lane_change_sim.sim_clock, lane_change_sim.vehicle_dynamics
+print("nodes", "numba" in sys.modules)
+"""
+    env = {**os.environ, "LANE_CHANGE_CACHE": str(tmp_path / "cache")}
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split("\n")[-3:] == ["prepare False", "nodes False", ""], r.stdout
