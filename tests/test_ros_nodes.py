@@ -306,6 +306,16 @@ def test_a_second_run_on_the_same_domain_is_refused(tmp_path):
     assert not node_processes()
 
 
+def test_a_process_whose_teardown_hangs_still_exits_with_its_code():
+    """run() bounds what follows a node's destruction (exit_within, TEARDOWN_S): a process stuck there (here a
+    sleep, as a hung middleware teardown would be) exits with its code once the bound is over, not later."""
+    code = "from lane_change_sim.common import exit_within; import time; exit_within(0.5, 7); time.sleep(60)"
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 7, r.stderr
+    assert time.monotonic() - t0 < 30  # the bound, not the sleep (imports take a few seconds under load)
+
+
 def test_a_node_joins_the_domain_only_once_the_clocks_check_is_done(tmp_path):
     """A node started with ``LCS_START_AFTER`` (as run_scenario.sh starts the run's nodes beside the clock) does not
     appear in the ROS graph while that file is missing, appears once it is there, and a SIGTERM while it waits ends

@@ -370,6 +370,24 @@ def _await_domain_check(stop: list[int]) -> None:
         time.sleep(0.02)
 
 
+#: once its node is destroyed (a recorder's bag closed), a process exits within this many seconds even if the
+#: middleware's teardown (the DDS participant and its threads) does not return: a driver started by hand once
+#: stayed after its run had ended, silent, in a make test (2026-12-22; not reproduced in 13 runs of its test since)
+TEARDOWN_S = 10.0
+
+
+def exit_within(seconds: float, code: int) -> None:
+    """End the process with ``code`` after ``seconds`` unless it has exited by then (a daemon timer)."""
+    def end() -> None:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+
+    timer = threading.Timer(seconds, end)
+    timer.daemon = True
+    timer.start()
+
+
 def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_making: bool = True,
         before_joining: Callable[[], None] | None = None) -> int:
     """rclpy main: spin until Ctrl-C, SIGTERM, SIGHUP or the node asks to stop; returns the node's exit code.
@@ -408,7 +426,7 @@ def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_maki
     if os.environ.get("LCS_LAUNCHER_PID", "").isdigit():  # started by run_scenario.sh: end with it, killed or not
         die_with_parent(signal.SIGTERM, int(os.environ["LCS_LAUNCHER_PID"]))
     code = 0
-    node = None
+    node = ex = None
     crashed = False
     try:
         try:
@@ -436,9 +454,13 @@ def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_maki
         traceback.print_exc()
         crashed = True
     finally:
+        if ex is not None:  # the executor lets go of the node before it is destroyed (Jazzy's order)
+            ex.remove_node(node)
+            ex.shutdown()
         if node is not None:
             node.destroy_node()  # it may still find a fault (a recorder whose disk is full as it closes the bag)
             code = getattr(node, "exit_code", None) or code
+        exit_within(TEARDOWN_S, code)
         if rclpy.ok():
             rclpy.try_shutdown()
     if crashed:  # exit 1 (as for any uncaught exception) at once: the interpreter's teardown of what the node had
