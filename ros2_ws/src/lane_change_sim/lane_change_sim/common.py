@@ -393,6 +393,9 @@ def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_maki
     """rclpy main: spin until Ctrl-C, SIGTERM, SIGHUP or the node asks to stop; returns the node's exit code.
     A node started by run_scenario.sh (``LCS_LAUNCHER_PID``) gets SIGTERM when the script dies, however it died.
 
+    It is a process's main, not a call to embed: once the node is destroyed the process ends within
+    ``TEARDOWN_S`` whatever the caller does next.
+
     ``before_joining`` is the part of the making that needs neither the node nor its parameters (imports, compiled
     kernels loaded from numba's cache, message schemas): it runs first, while the clock checks the domain, so that
     the making after the check (the critical path of a run's start) is short.
