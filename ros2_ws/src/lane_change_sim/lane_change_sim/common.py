@@ -458,8 +458,11 @@ def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_maki
         crashed = True
     finally:
         if ex is not None:  # the executor lets go of the node before it is destroyed (Jazzy's order)
-            ex.remove_node(node)
-            ex.shutdown()
+            try:
+                ex.remove_node(node)
+                ex.shutdown()
+            except Exception:  # noqa: BLE001  (an executor that failed mid-spin: the node is destroyed all the same)
+                traceback.print_exc()
         if node is not None:
             node.destroy_node()  # it may still find a fault (a recorder whose disk is full as it closes the bag)
             code = getattr(node, "exit_code", None) or code
