@@ -139,7 +139,8 @@ def run_case(kind: str, fault: str, root: Path) -> Result:
     finally:
         if watch is not None:
             watch.close()
-        if timer is not None:
+        if timer is not None:  # a script that ended first woke and stopped the process itself (stop_all)
+            timer.cancel()
             timer.join()
     time.sleep(0.5)
     res.leftovers = [cmd for _, cmd in run_processes(domain)]
@@ -174,9 +175,13 @@ def matrix(request, tmp_path_factory) -> dict[tuple[str, str], Result]:
     root = tmp_path_factory.mktemp("faults")
     selected = [(i.callspec.params["kind"], i.callspec.params["fault"]) for i in request.session.items
                 if getattr(i, "originalname", "") == "test_fault"]
+    # the longest cases first (a stop waits out its 10 s; the observers' and the teleop's runs go on to the end), so
+    # that the last round is not one long case alone
+    longest_first = sorted(selected, key=lambda c: (("SIGSTOP 10 s", "SIGKILL", "crash at start").index(c[1]),
+                                                    c[0] not in (*OBSERVERS, "teleop_joystick")))
     with ThreadPoolExecutor(max_workers=3) as pool:
-        futures = {case: pool.submit(run_case, *case, root) for case in selected}
-        results = {case: f.result() for case, f in futures.items()}
+        futures = {case: pool.submit(run_case, *case, root) for case in longest_first}
+        results = {case: futures[case].result() for case in selected}
     ARTIFACTS.mkdir(exist_ok=True)
     lines = ["| node | fault | exit | end_reason | named in summary.json | noticed after, s | script ended after, s |",
              "|---|---|---|---|---|---|---|"]
