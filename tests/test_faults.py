@@ -6,7 +6,7 @@ injected exception was raised (the crashing node writes it down), never from the
 under load cannot break them.
 
 The runs are paced to the wall clock (``--realtime 1``) so that "mid-run" is a moment the test can aim
-at: it waits for /clock to pass 1 s of simulated time, then strikes.  Three runs go at once, each on its
+at: it waits for /clock to pass 1 s of simulated time, then strikes.  Four runs go at once, each on its
 own ROS domain.  The measured times go to ``test-artifacts/fault_matrix.md`` (the README's table).
 """
 from __future__ import annotations
@@ -171,7 +171,8 @@ CASES = [(k, f) for k in KINDS for f in FAULTS]
 
 @pytest.fixture(scope="module")
 def matrix(request, tmp_path_factory) -> dict[tuple[str, str], Result]:
-    """Every selected case of the matrix, run three at a time (more only slows their start-ups down)."""
+    """Every selected case of the matrix, run four at a time (measured 2026-12-22, interleaved: 116 and 119 s
+    against 133 and 140 s three at a time, 114 s five at a time; a stopped case mostly waits)."""
     root = tmp_path_factory.mktemp("faults")
     selected = [(i.callspec.params["kind"], i.callspec.params["fault"]) for i in request.session.items
                 if getattr(i, "originalname", "") == "test_fault"]
@@ -179,7 +180,7 @@ def matrix(request, tmp_path_factory) -> dict[tuple[str, str], Result]:
     # that the last round is not one long case alone
     longest_first = sorted(selected, key=lambda c: (("SIGSTOP 10 s", "SIGKILL", "crash at start").index(c[1]),
                                                     c[0] not in (*OBSERVERS, "teleop_joystick")))
-    with ThreadPoolExecutor(max_workers=3) as pool:
+    with ThreadPoolExecutor(max_workers=4) as pool:
         futures = {case: pool.submit(run_case, *case, root) for case in longest_first}
         results = {case: futures[case].result() for case in selected}
     ARTIFACTS.mkdir(exist_ok=True)

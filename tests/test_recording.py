@@ -137,7 +137,7 @@ def test_killed_recorder_leaves_a_readable_bag(tmp_path):
 
     env = ros_env()
     bag = tmp_path / "killed"
-    p = subprocess.Popen(["bash", str(SCRIPT), "--seed", "2", "--realtime", "0.5", "--out", str(bag)], env=env,
+    p = subprocess.Popen(["bash", str(SCRIPT), "--seed", "2", "--realtime", "1", "--out", str(bag)], env=env,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     meta = bag / "metadata.yaml"
     deadline = time.monotonic() + 60
