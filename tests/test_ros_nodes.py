@@ -40,11 +40,10 @@ def test_networked_run_matches_the_core_step_for_step(tmp_path, lkv, lcv, seed):
     from sim_bridge.evaluation.batch import run_one
 
     env = ros_env()
-    rec = Listener(int(env["ROS_DOMAIN_ID"]))
+    rec = Listener(int(env["ROS_DOMAIN_ID"]))  # on the domain before any node of the run
     try:
-        time.sleep(1.0)  # let the recorder be discovered before the run starts
         r = run_script(["--lkv", lkv, "--lcv", lcv, "--seed", str(seed), "--out", str(tmp_path / "run"),
-                  "--start-delay", "6"], env)
+                  "--start-delay", "3"], env)
         time.sleep(0.5)
     finally:
         rec.close()
@@ -53,10 +52,10 @@ def test_networked_run_matches_the_core_step_for_step(tmp_path, lkv, lcv, seed):
     assert r.returncode == expected, r.stderr
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["end_reason"] == direct["end_reason"] and summary["steps"] == direct["steps"]
-    # step 0 was held the whole --start-delay (the recorder being ready early does not cut it short), so the
-    # listener, which the clock does not wait for, was matched in time
+    # step 0 was held the whole --start-delay after every participant had answered it (the recorder being ready
+    # early does not cut it short), so the listener, which the clock does not wait for, was matched in time
     stats = json.loads((tmp_path / "run" / "clock_stats.json").read_text())
-    assert stats["hold_s"] >= 6.0
+    assert 3.0 <= stats["held_after_answered_s"] < stats["hold_s"], stats
     # where a step's time goes: every awaited topic answered, within a step on average; a driver answers only
     # after a vehicle's state reached it, so its command comes after the earlier of the two states
     answer = stats["answer_ms"]

@@ -86,6 +86,7 @@ class SimClock(Node):
         self.started = self.waiting_since = self.last_repeat = time.monotonic()
         self.created = self.started
         self.all_answered = False
+        self.answered_at = 0.0  # when every participant had answered step 0 (the start hold counts from then)
         self.last_tick = self.last_check = self.last_graph_check = time.monotonic()
         ready_file = declare(self, "ready_file", "", "a file created once the clock has made sure that no other run "
                                                     "uses this ROS domain ('' = none)")
@@ -193,7 +194,8 @@ class SimClock(Node):
             # the start hold counts from the moment every participant has answered step 0 (they start after
             # this clock has checked the domain), so each of their subscribers gets the whole hold to match
             self.all_answered = True
-            self.started = max(self.started, time.monotonic())
+            self.answered_at = time.monotonic()
+            self.started = max(self.started, self.answered_at)
             for t in self.topics + [f"{r}/accel" for r in ROLES]:
                 names = publisher_nodes(self, "/" + t)
                 if names:
@@ -220,6 +222,7 @@ class SimClock(Node):
             write_file(self, self.stats_file, json.dumps({"steps": self.k, "wall_s": wall, "steps_per_s": self.k / wall,
                                                     "real_time_factor": self.k * self.dt / wall, "mode": self.mode,
                                                     "hold_s": self.first_tick - self.created,
+                                                    "held_after_answered_s": self.first_tick - self.answered_at,
                                                     "answer_ms": answer_ms}))
         super().destroy_node()
 
