@@ -315,6 +315,21 @@ def test_a_process_whose_teardown_hangs_still_exits_with_its_code():
     assert time.monotonic() - t0 < 30  # the bound, not the sleep (imports take a few seconds under load)
 
 
+def test_a_crashed_node_whose_teardown_hangs_still_exits_1():
+    """A node that crashes while being made, in a process whose rclpy shutdown then hangs: the bound ends the
+    process with the crash's exit status 1, not 0 (the launcher would take a crash for a clean exit)."""
+    code = ("import time, rclpy, lane_change_sim.common as c; c.TEARDOWN_S = 0.5; "
+            "rclpy.try_shutdown = lambda *a, **k: time.sleep(60)\n"
+            "def make(): raise RuntimeError('injected')\n"
+            "c.run(make, [])")
+    env = ros_env()
+    env.pop("LCS_LAUNCHER_PID", None)
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "RuntimeError: injected" in r.stderr, (r.returncode, r.stderr)
+    assert time.monotonic() - t0 < 30
+
+
 def test_a_node_joins_the_domain_only_once_the_clocks_check_is_done(tmp_path):
     """A node started with ``LCS_START_AFTER`` (as run_scenario.sh starts the run's nodes beside the clock) does not
     appear in the ROS graph while that file is missing, appears once it is there, and a SIGTERM while it waits ends

@@ -466,7 +466,7 @@ def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_maki
         if node is not None:
             node.destroy_node()  # it may still find a fault (a recorder whose disk is full as it closes the bag)
             code = getattr(node, "exit_code", None) or code
-        exit_within(TEARDOWN_S, code)
+        exit_within(TEARDOWN_S, 1 if crashed else code)
         if rclpy.ok():
             rclpy.try_shutdown()
     if crashed:  # exit 1 (as for any uncaught exception) at once: the interpreter's teardown of what the node had
