@@ -106,7 +106,7 @@ def _cmd_validate_tpm(a: argparse.Namespace) -> int:
 
 def _cmd_solve(a: argparse.Namespace) -> int:
     from policy_tools.defaults import solve_to_policy
-    from policy_tools.solver import check_compatible, check_memory
+    from policy_tools.solve_checks import check_compatible, check_memory
 
     check_out_file(a.out)
     cfg = MDPConfig.load(a.config)

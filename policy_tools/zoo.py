@@ -17,15 +17,17 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from .version import __version__
 from .cache import writable
 from .execution import executor
 from .mdp import MDPConfig
 from .npzfile import sha256_of
-from .policy import Policy
 from .tpm import TPM
+
+if TYPE_CHECKING:  # the look-up's module loads numba: imported where a policy file is read
+    from .policy import Policy
 
 INDEX = "index.json"
 #: what a zoo folder holds: its index and policy files named <name>-<key>.npz (and their temporary files)
@@ -99,6 +101,8 @@ def _entry(path: Path, pol: Policy, digest: str) -> dict[str, Any]:
 
 def write_index(folder: Path) -> list[dict[str, Any]]:
     """Rewrite ``index.json`` from the policy files in the folder (atomically)."""
+    from .policy import Policy
+
     entries = []
     for p in sorted(folder.glob("*.npz")):
         pol = Policy.load(p)
@@ -121,7 +125,7 @@ def sweep(roles: list[str], characters: dict[str, list[float]], weights: dict[st
     characters needs one solve per value, not per cell), with ``weights`` changed; returns the index.
     ``configs`` replaces a role's default MDP configuration file."""
     from .defaults import config_path, tpm_path
-    from .solver import check_compatible, check_memory
+    from .solve_checks import check_compatible, check_memory
 
     dropped = [r for r, values in characters.items() if values and r not in roles]
     if dropped:  # given, but for a role that is not swept: refused rather than ignored

@@ -194,7 +194,7 @@ def test_a_grid_over_the_memory_budget_is_refused(tmp_path, monkeypatch):
     """7. A 4e8-state MDP: the solver's arrays are estimated and refused before anything is allocated."""
     from policy_tools.checks import BudgetError, memory_budget
     from policy_tools.mdp import MDPConfig
-    from policy_tools.solver import check_memory
+    from policy_tools.solve_checks import check_memory
     from policy_tools.tpm import TPM
 
     grid = {"x_rel": [-40.0, 40.0, 400], "y_rel": [-0.5, 4.5, 100], "vx_rel": [-5.0, 5.0, 100],

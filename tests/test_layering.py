@@ -136,3 +136,34 @@ print("nodes", "numba" in sys.modules)
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.split("\n")[-3:] == ["prepare False", "nodes False", ""], r.stdout
+
+
+def test_a_refused_solve_or_sweep_loads_no_numba(tmp_path):
+    """A solve or sweep refused for its inputs (a config field, the other role's TPM, a grid over the memory
+    budget, a weight of the role not swept) says so before the compiled solver is imported: 0.3 s a refusal
+    instead of 0.85-1.0 s.  Checked in a fresh interpreter; each refusal exits 2."""
+    import yaml
+
+    models = ROOT / "policy_tools" / "models"
+    cfg = yaml.safe_load((models / "lkv.yaml").read_text())
+    bad = tmp_path / "gamma.yaml"
+    bad.write_text(yaml.safe_dump({**cfg, "gamma": 1.5}))
+    huge = tmp_path / "huge.yaml"
+    huge.write_text(yaml.safe_dump({**cfg, "grid": {**cfg["grid"], "x_rel": [-40.0, 40.0, 4001]}}))
+    out = str(tmp_path / "p.npz")
+    code = f"""
+import sys
+from lane_change_cli.main import main
+for args in (["solve", "--config", {str(bad)!r}, "--tpm", {str(models / 'lkv_tpm.npz')!r}, "--out", {out!r}],
+             ["solve", "--config", {str(models / 'lkv.yaml')!r}, "--tpm", {str(models / 'lcv_tpm.npz')!r}, "--out", {out!r}],
+             ["solve", "--config", {str(huge)!r}, "--tpm", {str(models / 'lkv_tpm.npz')!r}, "--out", {out!r}],
+             ["sweep", "--role", "lkv", "--beta-agg=0", "--out", {str(tmp_path / 'zoo')!r}]):
+    print(main(args), "numba" in sys.modules)
+"""
+    env = {**os.environ, "LANE_CHANGE_MEMORY_BUDGET": "1GiB"}
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split("\n")[-5:] == ["2 False"] * 4 + [""], r.stdout + r.stderr
+    for says in ("field 'gamma'", "lcv_tpm.npz is the LCV's model", "huge.yaml: a solve of its grid 4001 x",
+                 "--beta-agg is for the LCV"):
+        assert says in r.stderr, (says, r.stderr)
