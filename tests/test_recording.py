@@ -132,6 +132,42 @@ def test_the_recorder_loads_every_type_of_a_run_before_it_joins(recorded):
     assert {c.msgtype for c in conns.values()} <= set(RUN_TYPES)
 
 
+def test_metadata_yaml_after_every_flush_is_what_yaml_writes_of_the_bag(tmp_path):
+    """metadata.yaml is emitted once per set of topics with placeholders, the numbers put in at each flush: after
+    each flush and at the close its text is what PyYAML's own (pure-Python) safe_dump writes of the bag's
+    information, as topics are added and counts grow past a digit, and it describes the file (counts, times)."""
+    from policy_tools.data.bag import typestore
+    from sim_bridge.recording.bag_writer import BagWriter
+
+    ts = typestore()
+    String = ts.types["std_msgs/msg/String"]
+    cdr = bytes(ts.serialize_cdr(String(data="x"), "std_msgs/msg/String"))
+
+    def expected(w: BagWriter) -> str:
+        return yaml.safe_dump({"rosbag2_bagfile_information": w._info()}, sort_keys=False)
+
+    w = BagWriter(tmp_path / "bag", chunk_size=512)
+    meta = tmp_path / "bag" / "metadata.yaml"
+    assert meta.read_text() == expected(w)
+    w.add_topic("/a", "std_msgs/msg/String")
+    for i in range(12):
+        w.write("/a", 2_000_000_000 + i * 50_000_000, cdr)
+    w.flush()
+    assert meta.read_text() == expected(w)
+    w.add_topic("/b", "std_msgs/msg/String")  # a topic discovered mid-run
+    for i in range(120):
+        w.write("/b", 1_000_000_000 + i * 10_000_000, cdr)  # an earlier start
+        if i in (0, 9, 99):
+            w.flush()
+            assert meta.read_text() == expected(w)
+    info = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]
+    assert info["message_count"] == 12 + 100 and info["starting_time"]["nanoseconds_since_epoch"] == 1_000_000_000
+    assert [t["message_count"] for t in info["topics_with_message_count"]] == [12, 100]
+    assert info["duration"]["nanoseconds"] == 2_550_000_000 - 1_000_000_000
+    w.close()
+    assert meta.read_text() == expected(w) and "-10000" not in meta.read_text()
+
+
 def test_killed_recorder_leaves_a_readable_bag(tmp_path):
     from policy_tools.data.bag import BagContents, read_bag
 

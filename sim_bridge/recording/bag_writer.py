@@ -200,7 +200,7 @@ class _Topic:
     channel: int
     msgtype: str
     qos: list[dict[str, Any]]
-    type_hash: str  # RIHS01, computed once: metadata.yaml is rewritten at every flush
+    type_hash: str  # RIHS01, computed once
     count: int = 0
 
 
@@ -208,6 +208,12 @@ def _yaml(data: Any) -> str:
     """YAML as ``yaml.safe_dump`` writes it, by libyaml's emitter where PyYAML has it (the same text, 5x faster:
     metadata.yaml is rewritten at every flush, and the pure-Python emitter was most of the recorder's time)."""
     return yaml.dump(data, Dumper=getattr(yaml, "CSafeDumper", yaml.SafeDumper), sort_keys=False)
+
+
+#: metadata.yaml's numbers that change as messages come (start, duration, counts) are emitted once as these
+#: placeholders (negative: no count or time is), then put in as text at each flush (``BagWriter._metadata_text``)
+_MARK = -(10**18)
+
 
 @dataclass
 class BagWriter:
@@ -240,6 +246,7 @@ class BagWriter:
         self.flushed_ns: int | None = None  # the last message time the file holds for certain
         self.closed = False
         self.failed: DiskFullError | None = None
+        self._template: tuple[str, list[str]] | None = None  # metadata.yaml with placeholders, per set of topics
         self._guard(self._w.start, profile=Profile.ROS2, library="lane_change_sim bag_writer")
         self._guard(self._seal)
         self._write_metadata()
@@ -256,6 +263,7 @@ class BagWriter:
         ch = self._guard(self._w.register_channel, topic, MessageEncoding.CDR, self._schemas[msgtype],
                          metadata={"offered_qos_profiles": _yaml(qos).strip()})
         self.topics[topic] = _Topic(ch, msgtype, qos, typestore().hash_rihs01(msgtype))
+        self._template = None
 
     def _guard(self, write, *args, **kwargs) -> Any:
         """``write(*args, **kwargs)``, a write of the file; on a full disk go back to the last seal (the file
@@ -322,28 +330,46 @@ class BagWriter:
         if self.failed is None:  # else the last flush's metadata.yaml describes the file exactly
             self._write_metadata()
 
-    def _info(self) -> dict[str, Any]:
+    def _numbers(self) -> list[int]:
+        """The bag's changing numbers: start, duration, message count, then each topic's count."""
         start = self.start_ns or 0
-        duration = max(0, self.end_ns - start)
-        count = sum(t.count for t in self.topics.values())
+        counts = [t.count for t in self.topics.values()]
+        return [start, max(0, self.end_ns - start), sum(counts), *counts]
+
+    def _info(self, numbers: list[int] | None = None) -> dict[str, Any]:
+        """rosbag2's bag information of the file so far (``numbers`` instead of the bag's, as ``_numbers``)."""
+        start, duration, count, *counts = self._numbers() if numbers is None else numbers
         return {
             "version": 9, "storage_identifier": "mcap", "duration": {"nanoseconds": duration},
             "starting_time": {"nanoseconds_since_epoch": start}, "message_count": count,
             "topics_with_message_count": [
                 {"topic_metadata": {"name": name, "type": t.msgtype, "serialization_format": "cdr",
                                     "offered_qos_profiles": t.qos, "type_description_hash": t.type_hash},
-                 "message_count": t.count} for name, t in self.topics.items()],
+                 "message_count": n} for (name, t), n in zip(self.topics.items(), counts)],
             "compression_format": "", "compression_mode": "", "relative_file_paths": [self.path.name],
             "files": [{"path": self.path.name, "starting_time": {"nanoseconds_since_epoch": start},
                        "duration": {"nanoseconds": duration}, "message_count": count}],
             "custom_data": None, "ros_distro": "jazzy",
         }
 
+    def _metadata_text(self) -> str:
+        """metadata.yaml's text, as ``_yaml`` writes the bag information.  A run's (18 topics, 13 KB) took 6.7 ms
+        to emit, at each flush (one per simulated second: 8 a wall second in lockstep), so it is emitted once per
+        set of topics with a placeholder for each changing number, and each flush puts the numbers in: the write
+        path with a run's topics and flushes went from 63-64 to 23-29 us a message."""
+        if self._template is None:
+            marks = [_MARK - i for i in range(3 + len(self.topics))]
+            self._template = (_yaml({"rosbag2_bagfile_information": self._info(marks)}), [f": {m}\n" for m in marks])
+        text, marks = self._template
+        for mark, value in zip(marks, self._numbers()):
+            text = text.replace(mark, f": {value}\n")
+        return text
+
     def _write_metadata(self) -> None:
         """metadata.yaml rewritten atomically; on a full disk the previous one stays (it describes less)."""
         tmp = self.folder / "metadata.yaml.tmp"
         try:
-            tmp.write_text(_yaml({"rosbag2_bagfile_information": self._info()}))
+            tmp.write_text(self._metadata_text())
             tmp.replace(self.folder / "metadata.yaml")
         except OSError as exc:
             tmp.unlink(missing_ok=True)
