@@ -235,9 +235,16 @@ def bench_ros(lines: list[str], rounds: int = 3) -> None:
     print("\n".join(lines[-(rounds + 4):]), flush=True)
 
 
+#: the other 17 topics a recorded run's bag lists (their types do not matter here: metadata.yaml's size does)
+RUN_TOPICS = ("/clock", "/lcv/odom", "/lkv/accel", "/lcv/accel", "/lkv/cmd", "/lcv/cmd", "/lkv/perceived", "/lcv/perceived",
+              "/run/status", "/run/markers", "/run/initial_conditions", "/observers/ready", "/lkv/driver_info",
+              "/lcv/driver_info", "/lkv/driver_status", "/lcv/driver_status", "/sim_clock/status")
+
+
 def bench_bag_writer(lines: list[str]) -> None:
-    """The recorder's write path (CDR bytes into zstd-chunked MCAP with the flushes of a run) against
-    serialising the same messages alone, in messages/s."""
+    """The recorder's write path (CDR bytes into zstd-chunked MCAP with the flushes of a run, into a bag of a run's
+    18 topics: metadata.yaml, rewritten at each flush, lists them all) against serialising the same messages alone,
+    in messages/s."""
     import tempfile
 
     from nav_msgs.msg import Odometry
@@ -258,6 +265,8 @@ def bench_bag_writer(lines: list[str]) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         w = BagWriter(Path(tmp) / "bench")
         w.add_topic("/lkv/odom", "nav_msgs/msg/Odometry")
+        for topic in RUN_TOPICS:
+            w.add_topic(topic, "std_msgs/msg/String")
         t = time.perf_counter()
         for k, data in enumerate(raw):
             w.write("/lkv/odom", k * 50_000_000, data)
@@ -268,7 +277,7 @@ def bench_bag_writer(lines: list[str]) -> None:
     lines += ["## Recorder write path (in-process, nav_msgs/Odometry)", "",
               "| job | messages/s | ratio to serialise alone |", "|---|---|---|",
               f"| serialize_message alone (baseline) | {base:.0f} | 1.0 |",
-              f"| BagWriter.write with a flush per simulated second | {rate:.0f} | {rate / base:.2f} |", ""]
+              f"| BagWriter.write with a flush per simulated second, 18 topics | {rate:.0f} | {rate / base:.2f} |", ""]
     print("\n".join(lines[-4:-1]), flush=True)
 
 
