@@ -268,7 +268,10 @@ def test_a_dying_supervisor_or_clock_is_a_fault_not_a_success(tmp_path, node, si
         if (out / "logs" / "scenario_supervisor.log").exists():
             pid = next((int(ln.split()[0]) for ln in node_processes() if ln.split()[2].endswith(f"/{node}")), None)
     assert pid is not None
-    time.sleep(5.0)  # the run is moving
+    while not (out / "logs" / ".moving").exists() and time.monotonic() < deadline:  # the clock's first tick
+        time.sleep(0.05)
+    assert (out / "logs" / ".moving").exists(), p.stderr.read() if p.poll() is not None else "not moving after 60 s"
+    time.sleep(0.5)  # mid-run
     os.kill(pid, sig)
     rc = p.wait(timeout=60)
     err = p.stderr.read()
