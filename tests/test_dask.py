@@ -71,10 +71,14 @@ def cluster(tmp_path):
 
 
 def _small_configs(tmp_path) -> tuple[Path, Path]:
+    """Both roles' MDPs on grids of about 10,000 states (the claims here are about where a solve runs, not its
+    size: a solve takes about 0.2 s instead of 1-2 s)."""
     paths = []
     for role in ("lkv", "lcv"):
+        cfg = small_config(role) | {"name": role}
+        cfg["grid"] = cfg["grid"] | {"x_rel": [-20.0, 20.0, 6], "v_int": [-4.0, 4.0, 3]}
         p = tmp_path / f"{role}.yaml"
-        p.write_text(yaml.safe_dump(small_config(role) | {"name": role}))
+        p.write_text(yaml.safe_dump(cfg))
         paths.append(p)
     return tuple(paths)
 
