@@ -15,10 +15,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import numba as nb
 import numpy as np
 
 from . import npzfile
+from .lookup import query as interpreted_query
 from .mdp import STATE_NAMES, MDPConfig
 
 FORMAT = "lane-change-policy"
@@ -26,77 +26,27 @@ VERSION = 1
 LOOKUPS = ("nearest", "linear")
 
 
-@nb.njit(cache=True)
-def _query(lo, step, n, state, table, action_values, linear, out):
-    """Fill ``out`` with the action for ``state``; returns 1 if the state was clamped, 0 if not, and 2
-    (``out`` untouched) if a component is not finite."""
-    for d in range(5):
-        if not np.isfinite(state[d]):
-            return 2
-    clamped = 0
-    idx = np.empty(5, np.int64)
-    frac = np.empty(5)
-    for d in range(5):
-        q = state[d]
-        hi = lo[d] + step[d] * (n[d] - 1)
-        if q < lo[d]:
-            q = lo[d]
-            clamped = 1
-        elif q > hi:
-            q = hi
-            clamped = 1
-        if n[d] == 1:
-            idx[d] = 0
-            frac[d] = 0.0
-            continue
-        u = (q - lo[d]) / step[d]
-        if linear:
-            i0 = min(int(np.floor(u)), n[d] - 2)
-            idx[d] = i0
-            frac[d] = u - i0
-        else:
-            idx[d] = min(int(np.floor(u + 0.5)), n[d] - 1)
-            frac[d] = 0.0
-    k = action_values.shape[1]
-    if not linear:
-        a = table[idx[0], idx[1], idx[2], idx[3], idx[4]]
-        for c in range(k):
-            out[c] = action_values[a, c]
-        return clamped
-    for c in range(k):
-        out[c] = 0.0
-    for corner in range(32):
-        w = 1.0
-        i = np.empty(5, np.int64)
-        for d in range(5):
-            bit = (corner >> d) & 1
-            f = frac[d]
-            if bit:
-                w *= f
-                i[d] = min(idx[d] + 1, n[d] - 1)
-            else:
-                w *= 1.0 - f
-                i[d] = idx[d]
-        if w == 0.0:
-            continue
-        a = table[i[0], i[1], i[2], i[3], i[4]]
-        for c in range(k):
-            out[c] += w * action_values[a, c]
-    return clamped
+_compiled = None
 
 
-def load_lookup() -> None:
-    """Load the compiled look-up from numba's cache (compile it, on first use) before any policy is at hand: a
-    driver node does this before it joins the ROS domain.  The arguments have the types ``Policy`` passes."""
-    _query(np.zeros(5), np.ones(5), np.ones(5, np.int64), np.zeros(5), np.zeros((1,) * 5, np.int32), np.zeros((1, 1)),
-           True, np.zeros(1))
+def compiled_query():
+    """The look-up compiled by numba (loaded from its cache, or compiled on first use); numba is imported here, so a
+    process that queries only through the interpreter (``Policy(..., compiled=False)``) never loads it."""
+    global _compiled
+    if _compiled is None:
+        import numba as nb
+
+        _compiled = nb.njit(cache=True)(interpreted_query)
+    return _compiled
 
 
 class Policy:
     """A solved SDP policy: the action table on the MDP grid, its value function and settings."""
 
     def __init__(self, cfg: MDPConfig, table: np.ndarray, value: np.ndarray, meta: dict[str, Any] | None = None,
-                 lookup: str = "nearest") -> None:
+                 lookup: str = "nearest", compiled: bool = True) -> None:
+        """``compiled``: query through numba (fast for many queries) or the interpreter (no numba import; tens of us
+        a query, what a driver node taking one a step needs); the same function, the same actions."""
         if table.shape != cfg.shape:
             raise ValueError(f"action table shape {table.shape} does not match the grid {cfg.shape}")
         self.cfg = cfg
@@ -105,9 +55,19 @@ class Policy:
         self.value = value
         self.meta = meta or {}
         self.action_values = np.ascontiguousarray(cfg.action_values, float)
-        self._lo = np.array([a.lo for a in cfg.state_axes])
-        self._step = np.array([a.step for a in cfg.state_axes])
-        self._n = np.array([a.n for a in cfg.state_axes], np.int64)
+        self.compiled = compiled
+        axes = cfg.state_axes
+        grid = [[float(a.lo) for a in axes], [float(a.step) for a in axes]]
+        shape = [[int(a.n) for a in axes], [st // self.table.itemsize for st in self.table.strides]]
+        actions = self.action_values.reshape(-1)
+        if compiled:
+            self._query = compiled_query()
+            self._grid = (np.array(grid), np.array(shape, np.int64))
+            self._actions, self._work = actions, (np.zeros(32, np.int64), np.zeros(32))
+        else:
+            self._query, self._grid = interpreted_query, (grid, shape)
+            self._actions, self._work = actions.tolist(), ([0] * 32, [0.0] * 32)
+        self._flat = self.table.reshape(-1)
         self.lookup = lookup
         self.last_clamped = False
 
@@ -126,13 +86,21 @@ class Policy:
         s = np.asarray(state, dtype=np.float64)
         if s.shape != (5,):
             raise ValueError(f"state must have 5 components [X_rel, Y_rel, vX_rel, vY_rel, v_int], got shape {s.shape}")
-        out = np.empty(self.action_values.shape[1])
-        status = _query(self._lo, self._step, self._n, s, self.table, self.action_values, self._linear, out)
+        status, out = self._lookup(s)
         if status == 2:
             bad = [f"{n}={v}" for n, v in zip(STATE_NAMES, s) if not np.isfinite(v)]
             raise ValueError(f"state has non-finite components ({', '.join(bad)}): no action for it")
         self.last_clamped = status == 1
         return out
+
+    def _lookup(self, s: np.ndarray) -> tuple[int, np.ndarray]:
+        k = self.action_values.shape[1]
+        if self.compiled:
+            out = np.empty(k)
+            return self._query(*self._grid, s, self._flat, self._actions, self._linear, out, *self._work), out
+        values = [0.0] * k
+        status = self._query(*self._grid, s.tolist(), self._flat, self._actions, self._linear, values, *self._work)
+        return status, np.array(values)
 
     def actions(self, states) -> tuple[np.ndarray, np.ndarray]:
         """Batch look-up: (actions (N, k), clamped mask (N,))."""
@@ -142,7 +110,8 @@ class Policy:
         out = np.empty((len(S), self.action_values.shape[1]))
         clamped = np.empty(len(S), bool)
         for i in range(len(S)):
-            clamped[i] = _query(self._lo, self._step, self._n, S[i], self.table, self.action_values, self._linear, out[i])
+            status, out[i] = self._lookup(S[i])
+            clamped[i] = status == 1
         return out, clamped
 
     def save(self, path: str | Path) -> None:
@@ -152,7 +121,7 @@ class Policy:
                                                    "action_values": self.action_values})
 
     @classmethod
-    def load(cls, path: str | Path, lookup: str = "nearest") -> "Policy":
+    def load(cls, path: str | Path, lookup: str = "nearest", compiled: bool = True) -> "Policy":
         meta, arr = npzfile.load(path, FORMAT, VERSION, {"action_index": "iu", "value": "f", "action_values": "f"})
         try:
             cfg = MDPConfig.from_dict(meta["mdp"], f"{path}: field 'mdp'")
@@ -174,14 +143,15 @@ class Policy:
                                          f"outside the {len(av)} actions")
         if not np.all(np.isfinite(arr["value"])):
             raise npzfile.ModelFileError(f"{path}: array 'value' has non-finite entries")
-        return cls(cfg, a.astype(np.int32), arr["value"], meta, lookup)
+        return cls(cfg, a.astype(np.int32), arr["value"], meta, lookup, compiled)
 
 
-def load_policy(path: str | Path, lookup: str = "nearest", allow_unconverged: bool = False) -> Policy:
+def load_policy(path: str | Path, lookup: str = "nearest", allow_unconverged: bool = False,
+                compiled: bool = True) -> Policy:
     """Load a policy file written by ``policy-tools solve`` to drive with it: a policy whose solve report
     says it did not converge is refused (:class:`~policy_tools.npzfile.ModelFileError`) unless
-    ``allow_unconverged`` (``Policy.load`` reads any policy, for inspection)."""
-    p = Policy.load(path, lookup)
+    ``allow_unconverged`` (``Policy.load`` reads any policy, for inspection).  ``compiled``: see :class:`Policy`."""
+    p = Policy.load(path, lookup, compiled)
     report = p.meta.get("solver") or {}
     if report.get("converged") is False and not allow_unconverged:
         raise npzfile.ModelFileError(

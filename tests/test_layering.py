@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import small_config
 
 ROOT = Path(__file__).resolve().parents[1]
 #: bottom to top: the data-to-policy tools, the simulation core and its adapters, the command line, the ROS nodes
@@ -114,8 +115,9 @@ def test_the_checker_finds_an_upward_import_and_a_circle():
 
 def test_a_runs_start_imports_no_numba_where_nothing_is_compiled(tmp_path):
     """numba's import costs 0.3-0.9 s on this machine: the launcher's `policy-tools prepare` of policies already
-    solved (before the clock starts) and the modules of the nodes (before any joins the domain) do without it;
-    an SDP or GT driver loads it before it joins (``before_joining``).  Checked in a fresh interpreter, with the
+    solved (before the clock starts) and the modules of the nodes (before any joins the domain) do without it, and
+    so does an SDP driver loading and querying its policy (the interpreter's look-up; the numba one would fail
+    this); a GT driver loads it before it joins (``before_joining``).  Checked in a fresh interpreter, with the
     default policies' cache files present (solving would need numba)."""
     pytest.importorskip("rclpy", reason="ROS 2 (rclpy) is not installed")
     code = """
@@ -131,11 +133,23 @@ print("prepare", "numba" in sys.modules)
 import lane_change_sim.drivers, lane_change_sim.mcap_recorder, lane_change_sim.rerun_bridge
 import lane_change_sim.scenario_supervisor, lane_change_sim.sim_clock, lane_change_sim.vehicle_dynamics
 print("nodes", "numba" in sys.modules)
+import numpy as np
+from lane_change_sim.drivers import _load_sdp_code
+from policy_tools import load_policy
+from policy_tools.mdp import MDPConfig
+from policy_tools.policy import Policy
+from sim_bridge.core.drivers import SdpDriver
+_load_sdp_code()
+cfg = MDPConfig.from_dict(CONFIG)
+Policy(cfg, np.zeros(cfg.shape, np.int32), np.zeros(cfg.shape), compiled=False).save("p.npz")
+SdpDriver(load_policy("p.npz", "linear", compiled=False), "lcv").policy.action(np.zeros(5))
+print("sdp driver", "numba" in sys.modules)
 """
     env = {**os.environ, "LANE_CHANGE_CACHE": str(tmp_path / "cache")}
-    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    code = f"CONFIG = {small_config('lcv')!r}\n" + code
+    r = subprocess.run([sys.executable, "-c", code], env=env, cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.split("\n")[-3:] == ["prepare False", "nodes False", ""], r.stdout
+    assert r.stdout.split("\n")[-4:] == ["prepare False", "nodes False", "sdp driver False", ""], r.stdout
 
 
 def test_a_refused_solve_or_sweep_loads_no_numba(tmp_path):

@@ -130,12 +130,13 @@ def test_pickled_arrays_are_refused(policy_file):
         npzfile.load(path, "lane-change-policy", 1, {})
 
 
-def test_lookup_nearest_linear_and_clamping():
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "interpreted"])
+def test_lookup_nearest_linear_and_clamping(compiled):
     cfg = MDPConfig.from_dict(small_config("lkv"))
     # a table whose action index grows with X_rel: a_X = -4 .. 4 across the X nodes
     xi = np.arange(cfg.shape[0])
     table = np.broadcast_to((xi * 8 // (cfg.shape[0] - 1))[:, None, None, None, None], cfg.shape).astype(np.int32)
-    p = Policy(cfg, table, np.zeros(cfg.shape))
+    p = Policy(cfg, table, np.zeros(cfg.shape), compiled=compiled)
     x_nodes = cfg.state_axes[0].values
     assert p.action([x_nodes[3], 2.0, 0.0, 0.0, 0.0])[0] == cfg.action_values[table[3, 0, 0, 0, 0], 0]
     assert not p.last_clamped
@@ -151,17 +152,45 @@ def test_lookup_nearest_linear_and_clamping():
         p.action([0, 0, 0])
 
 
-def test_the_lookup_loaded_before_a_policy_is_the_one_a_loaded_policy_uses(policy_file):
-    """An SDP driver node loads the compiled look-up before it knows its policy (policy.load_lookup, before it
-    joins the ROS domain): that must be the overload a policy read from its file calls, not a second one."""
-    from policy_tools.policy import _query, load_lookup, load_policy
+def _multilinear(p: Policy, s: np.ndarray) -> np.ndarray:
+    """The linear look-up written independently: the state clamped onto the grid, the 2^5 surrounding nodes'
+    actions weighted by the outer product of the per-axis weights."""
+    idx, wts = [], []
+    for a, q in zip(p.cfg.state_axes, s):
+        u = (min(max(q, a.lo), a.lo + a.step * (a.n - 1)) - a.lo) / a.step if a.n > 1 else 0.0
+        i0 = min(int(np.floor(u)), max(a.n - 2, 0))
+        f = u - i0
+        idx.append([i0, min(i0 + 1, a.n - 1)])
+        wts.append([1.0 - f, f])
+    w = np.einsum("a,b,c,d,e->abcde", *map(np.array, wts))
+    return np.einsum("abcde,abcdek->k", w, p.action_values[p.table[np.ix_(*idx)]])
 
-    load_lookup()
-    p = load_policy(policy_file[0], "linear")
-    p.action([0.0, 2.0, 0.0, 0.0, 0.0])
-    p.lookup = "nearest"
-    p.actions([[0.0, 2.0, 0.0, 0.0, 0.0]])
-    assert len(_query.signatures) == 1, _query.signatures
+
+def test_the_interpreted_lookup_gives_the_compiled_bits(policy_file):
+    """A driver node queries in the interpreter (no numba), the batch runs through numba: the same function, so
+    the same bits, for states inside, outside, on nodes and on the grid's edges, in both look-ups; the linear one
+    is also the multilinear interpolation written another way (to rounding)."""
+    path, _ = policy_file
+    fast, slow = load_policy(path, compiled=True), load_policy(path, compiled=False)
+    cfg = fast.cfg
+    lo = np.array([a.lo for a in cfg.state_axes])
+    hi = np.array([a.lo + a.step * (a.n - 1) for a in cfg.state_axes])
+    rng = np.random.default_rng(3)
+    inside = lo + rng.random((300, 5)) * (hi - lo)
+    around = lo - 0.2 * (hi - lo) + rng.random((300, 5)) * 1.4 * (hi - lo)
+    nodes = np.array([[a.lo + a.step * rng.integers(0, a.n) for a in cfg.state_axes] for _ in range(100)])
+    states = np.vstack([inside, around, nodes, lo, hi])
+    clamped = {}
+    for mode in ("nearest", "linear"):
+        fast.lookup = slow.lookup = mode
+        for i, s in enumerate(states):
+            a, b = fast.action(s), slow.action(s)
+            assert a.tobytes() == b.tobytes() and fast.last_clamped == slow.last_clamped, (mode, s, a, b)
+            clamped[i] = fast.last_clamped
+            if mode == "linear":
+                assert a == pytest.approx(_multilinear(fast, s), abs=1e-12), s
+    assert not any(clamped[i] for i in range(300)) and any(clamped[i] for i in range(300, 600))
+    assert not clamped[len(states) - 1]  # the upper edge is on the grid
 
 
 def test_a_non_finite_state_is_refused_not_looked_up(policy_file):

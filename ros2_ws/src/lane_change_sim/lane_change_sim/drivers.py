@@ -14,7 +14,6 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 from geometry_msgs.msg import AccelStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
@@ -162,13 +161,12 @@ class SdpDriverNode(DriverNode):
         try:
             pending = unsolved_policy(self.role, spec)
             path = self._solve_first(spec, pending) if pending else self._resolve(spec)
-            policy = load_policy(path, lookup)
+            policy = load_policy(path, lookup, compiled=False)  # one query a step: the interpreter's, without numba
         except (ModelFileError, FileNotFoundError, ZooError) as exc:
             raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'policy': {exc}") from None
         if policy.role != self.role:
             raise StartupError(f"{self.get_fully_qualified_name()}: parameter 'policy': {path} is an "
                                f"{policy.role.upper()} policy, but this driver drives the {self.role.upper()}")
-        policy.action(np.zeros(5))  # the compiled look-up loaded (or compiled, on first use) before step 0
         self.info.update(policy=str(path), policy_sha256=sha256_of(path), tpm_sha256=policy.meta.get("tpm_sha256", ""),
                          lookup=lookup, character=spec if not spec.endswith(".npz") else "")
         return SdpDriver(policy, self.role)
@@ -252,12 +250,9 @@ class PeerDriverNode(DriverNode):
 
 
 def _load_sdp_code() -> None:
-    """What every SDP driver loads before it knows its policy: policy_tools (numba) and the compiled look-up
-    (0.8 s and 0.6-0.9 s of a 2-2.5 s making, measured in a run)."""
+    """What every SDP driver loads before it knows its policy: policy_tools' reading of policies and zoos (its
+    look-up runs in the interpreter: no numba, 0.8 s of CPU a driver)."""
     from policy_tools import policies, zoo  # noqa: F401  (make_driver's imports)
-    from policy_tools.policy import load_lookup
-
-    load_lookup()
 
 
 def sdp_main(argv: list[str] | None = None) -> int:
