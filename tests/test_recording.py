@@ -132,6 +132,38 @@ def test_the_recorder_loads_every_type_of_a_run_before_it_joins(recorded):
     assert {c.msgtype for c in conns.values()} <= set(RUN_TYPES)
 
 
+def test_a_stamp_read_off_the_cdr_bytes_is_the_messages():
+    """The clock and the recorder read a message's stamp off its CDR bytes (no deserialising): rclpy's own
+    serialiser writes the bytes here, for stamped types of every size and for /clock; the big-endian form is
+    the same message with its bytes swapped by hand."""
+    import struct
+
+    from builtin_interfaces.msg import Time
+    from geometry_msgs.msg import AccelStamped
+    from nav_msgs.msg import Odometry
+    from rclpy.serialization import serialize_message
+    from rosgraph_msgs.msg import Clock
+    from std_msgs.msg import String
+
+    from sim_bridge.recording.bag_writer import header_stamp_ns
+    from sim_bridge.recording.cdr import leading_time_ns
+
+    for sec, nsec in ((0, 0), (3, 250_000_000), (2**31 - 1, 999_999_999), (-5, 1)):
+        odom, accel = Odometry(), AccelStamped()
+        odom.header.stamp = accel.header.stamp = Time(sec=sec, nanosec=nsec)
+        odom.header.frame_id, odom.child_frame_id = "map", "lkv/base_link"
+        clock = Clock(clock=Time(sec=sec, nanosec=nsec))
+        want = sec * 1_000_000_000 + nsec
+        for msgtype, m in (("nav_msgs/msg/Odometry", odom), ("geometry_msgs/msg/AccelStamped", accel),
+                           ("rosgraph_msgs/msg/Clock", clock)):
+            data = serialize_message(m)
+            assert leading_time_ns(data) == want == header_stamp_ns(msgtype, data), (msgtype, sec, nsec)
+        big = b"\x00\x00\x00\x00" + struct.pack(">iI", sec, nsec)
+        assert leading_time_ns(big) == want
+    assert leading_time_ns(b"\x00\x01\x00\x00\x01") is None
+    assert header_stamp_ns("std_msgs/msg/String", serialize_message(String(data="x"))) is None
+
+
 def test_metadata_yaml_after_every_flush_is_what_yaml_writes_of_the_bag(tmp_path):
     """metadata.yaml is emitted once per set of topics with placeholders, the numbers put in at each flush: after
     each flush and at the close its text is what PyYAML's own (pure-Python) safe_dump writes of the bag's

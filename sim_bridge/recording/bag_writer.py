@@ -18,7 +18,6 @@ import errno
 import json
 import os
 import shutil
-import struct
 import sys
 import tempfile
 from dataclasses import dataclass, field
@@ -30,6 +29,8 @@ import yaml
 
 from policy_tools.data.bag import MAGIC, BagContents, read_bag, typestore
 from policy_tools.data.tracks import DataError
+
+from .cdr import leading_time_ns
 
 if TYPE_CHECKING:
     from mcap.writer import Writer
@@ -435,7 +436,4 @@ def header_stamp_ns(msgtype: str, data: bytes) -> int | None:
     """The header stamp (or leading time) of a CDR message in ns, read without deserialising it;
     None when the type has none.  A zero stamp is t = 0 of the simulation, not "unset": the nodes of
     this simulator stamp every message with its step's time."""
-    if not _stamped(msgtype) or len(data) < 12:
-        return None
-    sec, nsec = struct.unpack_from("<iI" if data[1] == 1 else ">iI", data, 4)
-    return sec * 1_000_000_000 + nsec
+    return leading_time_ns(data) if _stamped(msgtype) else None

@@ -52,8 +52,17 @@ def stamp(k: int, dt_ns: int) -> Time:
     return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
+def stamp_ns(t: Time) -> int:
+    return t.sec * 1_000_000_000 + t.nanosec
+
+
+def step_at(t_ns: int, dt_ns: int) -> int:
+    """The step a stamp (ns) is the time of."""
+    return round(t_ns / dt_ns)
+
+
 def step_of(t: Time, dt_ns: int) -> int:
-    return round((t.sec * 1_000_000_000 + t.nanosec) / dt_ns)
+    return step_at(stamp_ns(t), dt_ns)
 
 
 #: more time for a discovered node's publishers to show (see ``refuse_a_second_run``)

@@ -28,6 +28,8 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 
+from sim_bridge.recording.cdr import leading_time_ns
+
 from .common import (
     END_STATES,
     EXIT_CODES,
@@ -40,8 +42,10 @@ from .common import (
     refuse_a_second_run,
     run,
     stamp,
+    stamp_ns,
     status_msg,
     status_state,
+    step_at,
     step_of,
     write_file,
 )
@@ -95,15 +99,20 @@ class SimClock(Node):
             write_file(self, ready_file)
         self.pub = self.create_publisher(Clock, "/clock", RELIABLE)
         self.status_pub = self.create_publisher(DiagnosticArray, "/sim_clock/status", RELIABLE)
+        # the answers' stamps are read off their CDR bytes (raw=True): deserialising an Odometry costs 0.1-0.2 ms,
+        # six a step, on the path of every step
         for r in ROLES:
-            self.create_subscription(Odometry, f"/{r}/odom", lambda m, t=f"{r}/odom": self._answer(t, m.header.stamp), RELIABLE)
-            self.create_subscription(AccelStamped, f"/{r}/cmd", lambda m, t=f"{r}/cmd": self._answer(t, m.header.stamp), RELIABLE)
+            self.create_subscription(Odometry, f"/{r}/odom", lambda b, t=f"{r}/odom": self._answer(t, leading_time_ns(b)),
+                                     RELIABLE, raw=True)
+            self.create_subscription(AccelStamped, f"/{r}/cmd", lambda b, t=f"{r}/cmd": self._answer(t, leading_time_ns(b)),
+                                     RELIABLE, raw=True)
             # not awaited (the supervisor's status implies it), but the supervisor waits for it: for the blame
-            self.create_subscription(AccelStamped, f"/{r}/accel", lambda m, r=r: self._on_accel(r, m), RELIABLE)
+            self.create_subscription(AccelStamped, f"/{r}/accel", lambda b, r=r: self._on_accel(r, leading_time_ns(b)),
+                                     RELIABLE, raw=True)
         self.create_subscription(DiagnosticArray, "/run/status", self._on_status, RELIABLE)
         if traffic:
             self.create_subscription(DiagnosticArray, "/traffic/status",
-                                     lambda d: self._answer("traffic/status", d.header.stamp), RELIABLE)
+                                     lambda d: self._answer("traffic/status", stamp_ns(d.header.stamp)), RELIABLE)
         # node -> (what it is doing, progress, when it last said so, when it first did)
         self.preparing: dict[str, tuple[str, str, float, float]] = {}
         self.waiting_for_cmd: dict[str, int] = {}  # role -> the step its vehicle still waits for a command of
@@ -165,12 +174,13 @@ class SimClock(Node):
             self.last_prepare_log = now
             self.get_logger().warning(f"step 0 waits for {name}, which is getting ready: {message}: {progress}")
 
-    def _on_accel(self, role: str, m: AccelStamped) -> None:
-        self.accel_seen[role] = max(self.accel_seen[role], step_of(m.header.stamp, self.dt_ns))
+    def _on_accel(self, role: str, t_ns: int | None) -> None:
+        if t_ns is not None:
+            self.accel_seen[role] = max(self.accel_seen[role], step_at(t_ns, self.dt_ns))
 
-    def _answer(self, topic: str, t) -> None:
-        if topic in self.seen:
-            step = step_of(t, self.dt_ns)
+    def _answer(self, topic: str, t_ns: int | None) -> None:
+        if topic in self.seen and t_ns is not None:
+            step = step_at(t_ns, self.dt_ns)
             if step == self.k > self.seen[topic] and self.k > 0:  # this step's first answer on the topic
                 self.answer_s[topic] += time.monotonic() - self.last_tick
                 self.answer_n[topic] += 1
@@ -183,7 +193,7 @@ class SimClock(Node):
             self.get_logger().info(f"run ended by the supervisor: {d.status[0].message}")
             self.exit_code = EXIT_CODES[state]
             return
-        self._answer("run/status", d.header.stamp)
+        self._answer("run/status", stamp_ns(d.header.stamp))
 
     def _try_advance(self) -> None:
         if self.exit_code is not None or min(self.seen.values()) < self.k:
