@@ -164,6 +164,41 @@ def test_a_stamp_read_off_the_cdr_bytes_is_the_messages():
     assert header_stamp_ns("std_msgs/msg/String", serialize_message(String(data="x"))) is None
 
 
+def test_an_odometry_read_off_its_cdr_bytes_is_the_deserialised_one():
+    """The drivers and the supervisor read odometry off the CDR bytes (odometry_view): for frame names of every
+    length modulo 8 (each moves the doubles' alignment), values random and non-finite, what it reads is what
+    rclpy deserialises, to the bit; the same from rosbags' big-endian serialisation; a cut message is refused."""
+    import struct
+
+    from nav_msgs.msg import Odometry
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from lane_change_sim.common import odometry_of
+    from policy_tools.data.bag import typestore
+    from sim_bridge.recording.cdr import odometry_view
+
+    rng = np.random.default_rng(5)
+    bits = lambda view: (view[:2], struct.pack("<6d", *view[2:]))  # noqa: E731  (nan compares by its bits)
+    for n1 in range(8):
+        for n2 in range(8):
+            m = Odometry()
+            m.header.stamp.sec, m.header.stamp.nanosec = int(rng.integers(0, 2**31)), int(rng.integers(0, 10**9))
+            m.header.frame_id, m.child_frame_id = "f" * n1, "lkv/base_link"[:n2]
+            values = rng.normal(size=16) * 100
+            values[rng.integers(0, 16)] = [np.nan, np.inf, -np.inf][n2 % 3]
+            p, q, t = m.pose.pose.position, m.pose.pose.orientation, m.twist.twist
+            p.x, p.y, p.z, q.x, q.y, q.z, q.w, t.linear.x, t.linear.y, t.linear.z, t.angular.z = map(float, values[:11])
+            m.pose.covariance[7] = m.twist.covariance[35] = float(values[11])
+            data = serialize_message(m)
+            want = bits(odometry_of(deserialize_message(data, Odometry)))
+            assert bits(odometry_view(data)) == want, (n1, n2)
+            big = typestore().serialize_cdr(typestore().deserialize_cdr(data, "nav_msgs/msg/Odometry"),
+                                            "nav_msgs/msg/Odometry", little_endian=False)
+            assert bytes(big[:2]) == b"\x00\x00" and bits(odometry_view(bytes(big))) == want, (n1, n2)
+    with pytest.raises(ValueError, match="not a CDR nav_msgs/msg/Odometry"):
+        odometry_view(data[:200])
+
+
 def test_metadata_yaml_after_every_flush_is_what_yaml_writes_of_the_bag(tmp_path):
     """metadata.yaml is emitted once per set of topics with placeholders, the numbers put in at each flush: after
     each flush and at the close its text is what PyYAML's own (pure-Python) safe_dump writes of the bag's

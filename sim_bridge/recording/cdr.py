@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import struct
+from typing import NamedTuple
 
 
 def leading_time_ns(data: bytes) -> int | None:
@@ -12,3 +13,35 @@ def leading_time_ns(data: bytes) -> int | None:
         return None
     sec, nsec = struct.unpack_from("<iI" if data[1] & 1 else ">iI", data, 4)
     return sec * 1_000_000_000 + nsec
+
+
+class OdometryView(NamedTuple):
+    """What the simulator reads of a nav_msgs/Odometry: its stamp, child frame, planar pose and body-frame velocity."""
+
+    stamp_ns: int
+    child_frame_id: str
+    x: float  # pose.pose.position
+    y: float
+    qz: float  # pose.pose.orientation (z, w)
+    qw: float
+    vx: float  # twist.twist.linear
+    vy: float
+
+
+def odometry_view(data: bytes) -> OdometryView:
+    """An Odometry's :class:`OdometryView` off its CDR bytes (rclpy takes 0.1-0.2 ms to deserialise one, most of it
+    for the two 36-element covariances, which the simulator does not read).  Layout (offsets from the end of the
+    encapsulation header, each field aligned to its size): header (stamp, frame_id), child_frame_id, pose (position
+    3 doubles, orientation 4, covariance 36), twist (linear 3, angular 3, covariance 36)."""
+    e = "<" if len(data) > 1 and data[1] & 1 else ">"
+    try:
+        sec, nsec, n1 = struct.unpack_from(e + "iII", data, 4)
+        o = (12 + n1 + 3) & ~3  # child_frame_id's length
+        (n2,) = struct.unpack_from(e + "I", data, 4 + o)
+        child = str(data[8 + o:8 + o + n2 - 1], "utf-8")
+        p = (o + 4 + n2 + 7) & ~7  # pose.pose.position
+        x, y, _, _, _, qz, qw = struct.unpack_from(e + "7d", data, 4 + p)
+        vx, vy = struct.unpack_from(e + "2d", data, 4 + p + 8 * (7 + 36))
+    except (struct.error, UnicodeDecodeError) as exc:
+        raise ValueError(f"not a CDR nav_msgs/msg/Odometry ({len(data)} bytes): {exc}") from None
+    return OdometryView(sec * 1_000_000_000 + nsec, child, x, y, qz, qw, vx, vy)

@@ -31,6 +31,7 @@ from std_msgs.msg import String
 from policy_tools.lifetime import die_with_parent
 from sim_bridge.core.traffic import Body
 from sim_bridge.core.vehicle import VehicleState
+from sim_bridge.recording.cdr import OdometryView
 
 #: reliable, keep-last 1000: replies from several publishers on one topic must not overwrite each other, and
 #: observers (recorder, viewer) may fall behind the lockstep by up to 1000 steps without losing a message
@@ -131,24 +132,28 @@ def perceived_odometry(s: VehicleState, cov, k: int, dt_ns: int, ns: str) -> Odo
     return m
 
 
-def from_odometry(m: Odometry, accel: tuple[float, float] = (0.0, 0.0)) -> VehicleState:
-    q = m.pose.pose.orientation
-    yaw = 2.0 * math.atan2(q.z, q.w)
+def odometry_of(m: Odometry) -> OdometryView:
+    """The :class:`OdometryView` of a deserialised Odometry (or of anything with its fields, e.g. a bag's)."""
+    p, q, v = m.pose.pose.position, m.pose.pose.orientation, m.twist.twist.linear
+    return OdometryView(stamp_ns(m.header.stamp), m.child_frame_id, p.x, p.y, q.z, q.w, v.x, v.y)
+
+
+def from_odometry(m: Odometry | OdometryView, accel: tuple[float, float] = (0.0, 0.0)) -> VehicleState:
+    o = m if isinstance(m, OdometryView) else odometry_of(m)
+    yaw = 2.0 * math.atan2(o.qz, o.qw)
     c, sn = math.cos(yaw), math.sin(yaw)
-    u, v = m.twist.twist.linear.x, m.twist.twist.linear.y
-    return VehicleState(m.pose.pose.position.x, m.pose.pose.position.y, c * u - sn * v, sn * u + c * v,
-                        accel[0], accel[1], yaw)
+    return VehicleState(o.x, o.y, c * o.vx - sn * o.vy, sn * o.vx + c * o.vy, accel[0], accel[1], yaw)
 
 
-def foreign_data(m: Odometry | AccelStamped, role: str) -> str | None:
+def foreign_data(m: Odometry | OdometryView | AccelStamped, role: str) -> str | None:
     """Why a message on one of ``role``'s run topics cannot be this run's (a non-finite number, another
     vehicle's frame), or None: a stray publisher's data must end the run, not steer it."""
-    if isinstance(m, Odometry):
-        p, q, v = m.pose.pose.position, m.pose.pose.orientation, m.twist.twist.linear
-        fields = {"pose.position.x": p.x, "pose.position.y": p.y, "pose.orientation.z": q.z,
-                  "pose.orientation.w": q.w, "twist.linear.x": v.x, "twist.linear.y": v.y}
-        if m.child_frame_id != f"{role}/base_link":
-            return f"child_frame_id {m.child_frame_id!r} is not {role}/base_link"
+    if not isinstance(m, AccelStamped):
+        o = m if isinstance(m, OdometryView) else odometry_of(m)
+        fields = {"pose.position.x": o.x, "pose.position.y": o.y, "pose.orientation.z": o.qz,
+                  "pose.orientation.w": o.qw, "twist.linear.x": o.vx, "twist.linear.y": o.vy}
+        if o.child_frame_id != f"{role}/base_link":
+            return f"child_frame_id {o.child_frame_id!r} is not {role}/base_link"
     else:
         fields = {"accel.linear.x": m.accel.linear.x, "accel.linear.y": m.accel.linear.y}
     bad = [f"{k} = {v!r}" for k, v in fields.items() if not math.isfinite(v)]

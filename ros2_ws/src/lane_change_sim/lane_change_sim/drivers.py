@@ -32,6 +32,7 @@ from sim_bridge.core.drivers import (
 from sim_bridge.core.scenario import ScenarioConfig, Sensor, check_steps
 from sim_bridge.core.scene_run import SceneConfig, bounded
 from sim_bridge.core.traffic import Body
+from sim_bridge.recording.cdr import OdometryView, odometry_view
 
 from .common import (
     LATCHED,
@@ -46,7 +47,7 @@ from .common import (
     from_odometry,
     perceived_odometry,
     run,
-    step_of,
+    step_at,
     stop_on_run_end,
 )
 
@@ -74,7 +75,7 @@ class DriverNode(Node):
         self.other = "lcv" if self.role == "lkv" else "lkv"
         self.initial = None
         self.sensor = None
-        self.states: dict[str, dict[int, Odometry]] = {"lkv": {}, "lcv": {}}
+        self.states: dict[str, dict[int, OdometryView]] = {"lkv": {}, "lcv": {}}
         self.sent: dict[int, Command] = {}
         self.cmd = Command(0.0)
         self.exit_code = None
@@ -85,7 +86,8 @@ class DriverNode(Node):
         self.perceived: tuple[int, Odometry] | None = None  # the last one, with its step
         self.create_subscription(String, "/run/initial_conditions", self._on_initial, LATCHED)
         for r in ROLES:
-            self.create_subscription(Odometry, f"/{r}/odom", lambda m, r=r: self._on_odom(r, m), RELIABLE)
+            self.create_subscription(Odometry, f"/{r}/odom", lambda b, r=r: self._on_odom(r, b), RELIABLE,
+                                     raw=True)  # read off the CDR bytes: see odometry_view
         self.traffic: TrafficView | None = None
         stop_on_run_end(self)
 
@@ -109,9 +111,10 @@ class DriverNode(Node):
         for k in sorted(set(self.states["lkv"]) & set(self.states["lcv"]) - set(self.sent)):
             self._step(k)
 
-    def _on_odom(self, role: str, msg: Odometry) -> None:
-        k = step_of(msg.header.stamp, self.dt_ns)
-        self.states[role][k] = msg
+    def _on_odom(self, role: str, data: bytes) -> None:
+        o = odometry_view(data)
+        k = step_at(o.stamp_ns, self.dt_ns)
+        self.states[role][k] = o
         if k in self.states[self.other if role == self.role else self.role]:
             self._step(k)
 

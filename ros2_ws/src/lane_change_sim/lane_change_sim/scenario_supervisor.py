@@ -40,6 +40,7 @@ from sim_bridge.core.scene_run import Judge, SceneConfig, bodies, last_step, run
 from sim_bridge.core.traffic import BACKGROUNDS
 from sim_bridge.core.vehicle import LENGTH, WIDTH
 from sim_bridge.evaluation.scenes import SceneRun, score
+from sim_bridge.recording.cdr import OdometryView, odometry_view
 
 from .common import (
     EXIT_CODES,
@@ -59,6 +60,7 @@ from .common import (
     stamp,
     status_msg,
     status_state,
+    step_at,
     step_of,
     watch_clock,
 )
@@ -94,7 +96,7 @@ class ScenarioSupervisor(Node):
         self.dt_ns = dt_to_ns(dt)
         self.scene = self._load_scene(dt, decision_dt)
         self.trace = Trace(self.cfg)
-        self.states: dict[str, dict[int, Odometry]] = {r: {} for r in ROLES}
+        self.states: dict[str, dict[int, OdometryView]] = {r: {} for r in ROLES}
         self.accels: dict[str, dict[int, tuple[float, float]]] = {r: {} for r in ROLES}
         self.cmds: dict[str, Command] = {r: Command(0.0) for r in ROLES}
         self.k = 0
@@ -109,7 +111,8 @@ class ScenarioSupervisor(Node):
                                    "shoulder": self.cfg.shoulder,
                                    "initial": vars(self.ic), "dt": dt, **self._scene_conditions()}))
         for r in ROLES:
-            self.create_subscription(Odometry, f"/{r}/odom", lambda m, r=r: self._on_odom(r, m), RELIABLE)
+            self.create_subscription(Odometry, f"/{r}/odom", lambda b, r=r: self._on_odom(r, b), RELIABLE,
+                                     raw=True)  # read off the CDR bytes: see odometry_view
             self.create_subscription(AccelStamped, f"/{r}/accel", lambda m, r=r: self._on_accel(r, m), RELIABLE)
             self.create_subscription(AccelStamped, f"/{r}/cmd", lambda m, r=r: self._on_cmd(r, m), RELIABLE)
         self.create_subscription(DiagnosticArray, "/sim_clock/status", self._on_clock_status, RELIABLE)
@@ -154,7 +157,7 @@ class ScenarioSupervisor(Node):
                 "v0": v0, "ids": {r: tr[r].vid for r in ROLES}, "sizes": {r: [tr[r].length, tr[r].width] for r in ROLES},
                 "safe_distance": self.scene_cfg.safe_distance, "background": self.scene_cfg.background}
 
-    def _refused(self, role: str, topic: str, m: Odometry | AccelStamped) -> bool:
+    def _refused(self, role: str, topic: str, m: OdometryView | AccelStamped) -> bool:
         """End the run as a fault if ``m`` on /role/topic cannot be this run's data (see ``foreign_data``)."""
         why = foreign_data(m, role)
         if why is None:
@@ -176,10 +179,11 @@ class ScenarioSupervisor(Node):
         self.accels[role][step_of(m.header.stamp, self.dt_ns)] = (m.accel.linear.x, m.accel.linear.y)
         self._advance()
 
-    def _on_odom(self, role: str, m: Odometry) -> None:
+    def _on_odom(self, role: str, data: bytes) -> None:
+        m = odometry_view(data)
         if self._refused(role, "odom", m):
             return
-        k = step_of(m.header.stamp, self.dt_ns)
+        k = step_at(m.stamp_ns, self.dt_ns)
         if k < self.k and self.trace.t:
             self._status(k)  # a repeated step: repeat the answer
             return
