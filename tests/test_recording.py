@@ -199,6 +199,44 @@ def test_an_odometry_read_off_its_cdr_bytes_is_the_deserialised_one():
         odometry_view(data[:200])
 
 
+def test_an_accel_and_a_status_read_off_their_cdr_bytes_are_the_deserialised_ones():
+    """The supervisor and the vehicles read commands and accelerations off the CDR bytes (accel_view): what rclpy
+    deserialises, to the bit, for frame names of every length modulo 8 and from rosbags' big-endian bytes.  The
+    nodes deserialise a status only when it may hold an end state (run_end): one whose text merely mentions
+    'completed' still reads as running."""
+    import struct
+
+    from geometry_msgs.msg import AccelStamped
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from lane_change_sim.common import run_end, stamp_ns, status_msg
+    from policy_tools.data.bag import typestore
+    from sim_bridge.recording.cdr import accel_view
+
+    rng = np.random.default_rng(6)
+    for n1 in range(8):
+        m = AccelStamped()
+        m.header.stamp.sec, m.header.stamp.nanosec = int(rng.integers(0, 2**31)), int(rng.integers(0, 10**9))
+        m.header.frame_id = "m" * n1
+        m.accel.linear.x, m.accel.linear.y = float(rng.normal()), [np.nan, np.inf, float(rng.normal())][n1 % 3]
+        m.accel.linear.z, m.accel.angular.z = 7.0, 8.0
+        data = serialize_message(m)
+        d = deserialize_message(data, AccelStamped)
+        want = (stamp_ns(d.header.stamp), struct.pack("<2d", d.accel.linear.x, d.accel.linear.y))
+        v = accel_view(data)
+        assert (v.stamp_ns, struct.pack("<2d", v.ax, v.ay)) == want, n1
+        big = typestore().serialize_cdr(typestore().deserialize_cdr(data, "geometry_msgs/msg/AccelStamped"),
+                                        "geometry_msgs/msg/AccelStamped", little_endian=False)
+        v = accel_view(bytes(big))
+        assert (v.stamp_ns, struct.pack("<2d", v.ax, v.ay)) == want, n1
+    with pytest.raises(ValueError, match="not a CDR geometry_msgs/msg/AccelStamped"):
+        accel_view(data[:20])
+    for state, message, want in (("running", "", None), ("running", "not completed yet", None),
+                                 ("completed", "lane change completed", "completed"), ("collision", "", "collision"),
+                                 ("fault", "/lkv/sdp_driver killed", "fault")):
+        assert run_end(serialize_message(status_msg("/scenario_supervisor", state, message, 3, DT_NS))) == want
+
+
 def test_metadata_yaml_after_every_flush_is_what_yaml_writes_of_the_bag(tmp_path):
     """metadata.yaml is emitted once per set of topics with placeholders, the numbers put in at each flush: after
     each flush and at the close its text is what PyYAML's own (pure-Python) safe_dump writes of the bag's

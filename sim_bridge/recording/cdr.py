@@ -45,3 +45,29 @@ def odometry_view(data: bytes) -> OdometryView:
     except (struct.error, UnicodeDecodeError) as exc:
         raise ValueError(f"not a CDR nav_msgs/msg/Odometry ({len(data)} bytes): {exc}") from None
     return OdometryView(sec * 1_000_000_000 + nsec, child, x, y, qz, qw, vx, vy)
+
+
+class AccelView(NamedTuple):
+    """What the simulator reads of a geometry_msgs/AccelStamped: its stamp and planar linear acceleration."""
+
+    stamp_ns: int
+    ax: float  # accel.linear
+    ay: float
+
+
+def accel_view(data: bytes) -> AccelView:
+    """An AccelStamped's :class:`AccelView` off its CDR bytes: header (stamp, frame_id), then accel.linear (3
+    doubles, aligned to 8) and accel.angular."""
+    e = "<" if len(data) > 1 and data[1] & 1 else ">"
+    try:
+        sec, nsec, n1 = struct.unpack_from(e + "iII", data, 4)
+        ax, ay = struct.unpack_from(e + "2d", data, 4 + ((12 + n1 + 7) & ~7))
+    except struct.error as exc:
+        raise ValueError(f"not a CDR geometry_msgs/msg/AccelStamped ({len(data)} bytes): {exc}") from None
+    return AccelView(sec * 1_000_000_000 + nsec, ax, ay)
+
+
+def holds_any(data: bytes, words: tuple[bytes, ...]) -> bool:
+    """Whether any of ``words`` occurs in the serialised message: a CDR string is its UTF-8 bytes, so a message
+    holding one of them as a field's value passes (then deserialise it to be sure), and one that fails holds none."""
+    return any(w in data for w in words)

@@ -31,7 +31,7 @@ from std_msgs.msg import String
 from policy_tools.lifetime import die_with_parent
 from sim_bridge.core.traffic import Body
 from sim_bridge.core.vehicle import VehicleState
-from sim_bridge.recording.cdr import OdometryView
+from sim_bridge.recording.cdr import AccelView, OdometryView, holds_any
 
 #: reliable, keep-last 1000: replies from several publishers on one topic must not overwrite each other, and
 #: observers (recorder, viewer) may fall behind the lockstep by up to 1000 steps without losing a message
@@ -145,17 +145,16 @@ def from_odometry(m: Odometry | OdometryView, accel: tuple[float, float] = (0.0,
     return VehicleState(o.x, o.y, c * o.vx - sn * o.vy, sn * o.vx + c * o.vy, accel[0], accel[1], yaw)
 
 
-def foreign_data(m: Odometry | OdometryView | AccelStamped, role: str) -> str | None:
+def foreign_data(m: OdometryView | AccelView, role: str) -> str | None:
     """Why a message on one of ``role``'s run topics cannot be this run's (a non-finite number, another
     vehicle's frame), or None: a stray publisher's data must end the run, not steer it."""
-    if not isinstance(m, AccelStamped):
-        o = m if isinstance(m, OdometryView) else odometry_of(m)
-        fields = {"pose.position.x": o.x, "pose.position.y": o.y, "pose.orientation.z": o.qz,
-                  "pose.orientation.w": o.qw, "twist.linear.x": o.vx, "twist.linear.y": o.vy}
-        if o.child_frame_id != f"{role}/base_link":
-            return f"child_frame_id {o.child_frame_id!r} is not {role}/base_link"
+    if isinstance(m, OdometryView):
+        fields = {"pose.position.x": m.x, "pose.position.y": m.y, "pose.orientation.z": m.qz,
+                  "pose.orientation.w": m.qw, "twist.linear.x": m.vx, "twist.linear.y": m.vy}
+        if m.child_frame_id != f"{role}/base_link":
+            return f"child_frame_id {m.child_frame_id!r} is not {role}/base_link"
     else:
-        fields = {"accel.linear.x": m.accel.linear.x, "accel.linear.y": m.accel.linear.y}
+        fields = {"accel.linear.x": m.ax, "accel.linear.y": m.ay}
     bad = [f"{k} = {v!r}" for k, v in fields.items() if not math.isfinite(v)]
     return ", ".join(bad) + " (not finite)" if bad else None
 
@@ -189,6 +188,7 @@ def status_state(d: DiagnosticArray) -> str:
 
 
 END_STATES = ("collision", "completed", "timeout", "fault")
+_END_WORDS = tuple(s.encode() for s in END_STATES)
 
 
 def watch_clock(node: Node, on_stop: Callable[[str], None]) -> None:
@@ -232,19 +232,30 @@ def watch_clock(node: Node, on_stop: Callable[[str], None]) -> None:
     node.create_timer(0.1, check, clock=RclClock(clock_type=ClockType.STEADY_TIME))
 
 
+def run_end(data: bytes) -> str | None:
+    """The end state (one of ``END_STATES``) a serialised status reports, or None: only a message holding one of
+    their names is deserialised (the supervisor's status comes every step, the end once)."""
+    if not holds_any(data, _END_WORDS):
+        return None
+    from rclpy.serialization import deserialize_message
+
+    state = status_state(deserialize_message(data, DiagnosticArray))
+    return state if state in END_STATES else None
+
+
 def stop_on_run_end(node: Node) -> None:
     """Make ``node`` exit once the supervisor or the clock reports the end of the run (code 0), or once
     the clock has stopped (code 20, the fault's code: it logs why)."""
-    def on_status(d: DiagnosticArray) -> None:
-        if status_state(d) in END_STATES and getattr(node, "exit_code", None) is None:
+    def on_status(data: bytes) -> None:
+        if run_end(data) and getattr(node, "exit_code", None) is None:
             node.exit_code = 0
 
     def on_clock_stop(message: str) -> None:
         if getattr(node, "exit_code", None) is None:
             node.get_logger().error(f"{message}; ending")
             node.exit_code = EXIT_CODES["fault"]
-    node.create_subscription(DiagnosticArray, "/run/status", on_status, RELIABLE)
-    node.create_subscription(DiagnosticArray, "/sim_clock/status", on_status, RELIABLE)
+    node.create_subscription(DiagnosticArray, "/run/status", on_status, RELIABLE, raw=True)
+    node.create_subscription(DiagnosticArray, "/sim_clock/status", on_status, RELIABLE, raw=True)
     watch_clock(node, on_clock_stop)
 
 

@@ -40,7 +40,7 @@ from sim_bridge.core.scene_run import Judge, SceneConfig, bodies, last_step, run
 from sim_bridge.core.traffic import BACKGROUNDS
 from sim_bridge.core.vehicle import LENGTH, WIDTH
 from sim_bridge.evaluation.scenes import SceneRun, score
-from sim_bridge.recording.cdr import OdometryView, odometry_view
+from sim_bridge.recording.cdr import AccelView, OdometryView, accel_view, odometry_view
 
 from .common import (
     EXIT_CODES,
@@ -111,10 +111,10 @@ class ScenarioSupervisor(Node):
                                    "shoulder": self.cfg.shoulder,
                                    "initial": vars(self.ic), "dt": dt, **self._scene_conditions()}))
         for r in ROLES:
-            self.create_subscription(Odometry, f"/{r}/odom", lambda b, r=r: self._on_odom(r, b), RELIABLE,
-                                     raw=True)  # read off the CDR bytes: see odometry_view
-            self.create_subscription(AccelStamped, f"/{r}/accel", lambda m, r=r: self._on_accel(r, m), RELIABLE)
-            self.create_subscription(AccelStamped, f"/{r}/cmd", lambda m, r=r: self._on_cmd(r, m), RELIABLE)
+            # read off the CDR bytes (odometry_view, accel_view): rclpy's deserialising costs 0.05-0.14 ms a message
+            self.create_subscription(Odometry, f"/{r}/odom", lambda b, r=r: self._on_odom(r, b), RELIABLE, raw=True)
+            self.create_subscription(AccelStamped, f"/{r}/accel", lambda b, r=r: self._on_accel(r, b), RELIABLE, raw=True)
+            self.create_subscription(AccelStamped, f"/{r}/cmd", lambda b, r=r: self._on_cmd(r, b), RELIABLE, raw=True)
         self.create_subscription(DiagnosticArray, "/sim_clock/status", self._on_clock_status, RELIABLE)
         watch_clock(self, lambda message: self._finish("fault", self.k, message, node="/sim_clock"))
         # human drivers report when they fall back to the safe behaviour (and when the person is back)
@@ -157,7 +157,7 @@ class ScenarioSupervisor(Node):
                 "v0": v0, "ids": {r: tr[r].vid for r in ROLES}, "sizes": {r: [tr[r].length, tr[r].width] for r in ROLES},
                 "safe_distance": self.scene_cfg.safe_distance, "background": self.scene_cfg.background}
 
-    def _refused(self, role: str, topic: str, m: OdometryView | AccelStamped) -> bool:
+    def _refused(self, role: str, topic: str, m: OdometryView | AccelView) -> bool:
         """End the run as a fault if ``m`` on /role/topic cannot be this run's data (see ``foreign_data``)."""
         why = foreign_data(m, role)
         if why is None:
@@ -169,14 +169,16 @@ class ScenarioSupervisor(Node):
                          f"published by {senders}", node=name)
         return True
 
-    def _on_cmd(self, role: str, m: AccelStamped) -> None:
+    def _on_cmd(self, role: str, data: bytes) -> None:
+        m = accel_view(data)
         if not self._refused(role, "cmd", m):
-            self.cmds[role] = Command(m.accel.linear.x, m.accel.linear.y)
+            self.cmds[role] = Command(m.ax, m.ay)
 
-    def _on_accel(self, role: str, m: AccelStamped) -> None:
+    def _on_accel(self, role: str, data: bytes) -> None:
+        m = accel_view(data)
         if self._refused(role, "accel", m):
             return
-        self.accels[role][step_of(m.header.stamp, self.dt_ns)] = (m.accel.linear.x, m.accel.linear.y)
+        self.accels[role][step_at(m.stamp_ns, self.dt_ns)] = (m.ax, m.ay)
         self._advance()
 
     def _on_odom(self, role: str, data: bytes) -> None:

@@ -25,13 +25,13 @@ from nav_msgs.msg import Odometry
 from rclpy.clock import Clock as RclClock
 from rclpy.clock import ClockType
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 
 from sim_bridge.recording.cdr import leading_time_ns
 
 from .common import (
-    END_STATES,
     EXIT_CODES,
     OBSERVERS,
     RELIABLE,
@@ -41,6 +41,7 @@ from .common import (
     publisher_nodes,
     refuse_a_second_run,
     run,
+    run_end,
     stamp,
     stamp_ns,
     status_msg,
@@ -109,7 +110,7 @@ class SimClock(Node):
             # not awaited (the supervisor's status implies it), but the supervisor waits for it: for the blame
             self.create_subscription(AccelStamped, f"/{r}/accel", lambda b, r=r: self._on_accel(r, leading_time_ns(b)),
                                      RELIABLE, raw=True)
-        self.create_subscription(DiagnosticArray, "/run/status", self._on_status, RELIABLE)
+        self.create_subscription(DiagnosticArray, "/run/status", self._on_status, RELIABLE, raw=True)
         if traffic:
             self.create_subscription(DiagnosticArray, "/traffic/status",
                                      lambda d: self._answer("traffic/status", stamp_ns(d.header.stamp)), RELIABLE)
@@ -187,13 +188,14 @@ class SimClock(Node):
             self.seen[topic] = max(self.seen[topic], step)
         self._try_advance()
 
-    def _on_status(self, d: DiagnosticArray) -> None:
-        state = status_state(d)
-        if state in END_STATES and self.exit_code is None:
-            self.get_logger().info(f"run ended by the supervisor: {d.status[0].message}")
+    def _on_status(self, data: bytes) -> None:
+        state = run_end(data)
+        if state and self.exit_code is None:
+            message = deserialize_message(data, DiagnosticArray).status[0].message
+            self.get_logger().info(f"run ended by the supervisor: {message}")
             self.exit_code = EXIT_CODES[state]
             return
-        self._answer("run/status", stamp_ns(d.header.stamp))
+        self._answer("run/status", leading_time_ns(data))
 
     def _try_advance(self) -> None:
         if self.exit_code is not None or min(self.seen.values()) < self.k:

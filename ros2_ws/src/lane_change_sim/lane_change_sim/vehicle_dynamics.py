@@ -28,6 +28,7 @@ from std_msgs.msg import String
 from sim_bridge.core.human import HumanParams, fallback_command
 from sim_bridge.core.scenario import InitialConditions
 from sim_bridge.core.vehicle import VehicleState, make_vehicle
+from sim_bridge.recording.cdr import accel_view
 
 from .common import (
     LATCHED,
@@ -40,6 +41,7 @@ from .common import (
     publisher_nodes,
     run,
     status_msg,
+    step_at,
     step_of,
     stop_on_run_end,
     to_odometry,
@@ -71,7 +73,7 @@ class VehicleDynamics(Node):
         self.accel_pub = self.create_publisher(AccelStamped, "accel", RELIABLE)
         self.create_subscription(String, "/run/initial_conditions", self._on_initial, LATCHED)
         self.create_subscription(Clock, "/clock", self._on_clock, RELIABLE)
-        self.create_subscription(AccelStamped, "cmd", self._on_cmd, RELIABLE)
+        self.create_subscription(AccelStamped, "cmd", self._on_cmd, RELIABLE, raw=True)  # read by accel_view
         self.status_pub = self.create_publisher(DiagnosticArray, "driver_status", RELIABLE)
         self.other_k, self.other_at = -1, 0.0  # the other vehicle's latest state: the driver needs both
         self.last_check = time.monotonic()
@@ -119,18 +121,19 @@ class VehicleDynamics(Node):
         self.published = self.k
         self.published_at = time.monotonic()
 
-    def _on_cmd(self, msg: AccelStamped) -> None:
+    def _on_cmd(self, data: bytes) -> None:
         if self.model is None:
             return
+        msg = accel_view(data)
         if foreign_data(msg, self.role):  # a stray publisher's NaN never enters the state (the supervisor ends the run)
             return
-        k = step_of(msg.header.stamp, self.dt_ns)
+        k = step_at(msg.stamp_ns, self.dt_ns)
         if self.fallback and k >= self.k - 1:  # the driver answers (at most a step late): it drives again
             self._report("driving", f"commands from the {self.role.upper()}'s driver are back")
             self.fallback = ""
         if k != self.k or self.published != self.k:
             return
-        self._step(msg.accel.linear.x, msg.accel.linear.y)
+        self._step(msg.ax, msg.ay)
 
     def _step(self, ax: float, ay: float) -> None:
         self.model.step(ax, ay, self.dt)
