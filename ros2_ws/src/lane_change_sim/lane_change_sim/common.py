@@ -207,7 +207,7 @@ def watch_clock(node: Node, on_stop: Callable[[str], None]) -> None:
                         "launcher that waits for a core on another host ('' = none)")
     state = {"last": None, "done": False, "checked": time.monotonic(), "created": time.monotonic()}
 
-    def on_clock(_msg: Clock) -> None:
+    def on_clock(_data: bytes) -> None:  # its arrival is all that counts here: not deserialised
         if state["last"] is None and seen_file:
             write_file(node, seen_file)
         state["last"] = time.monotonic()
@@ -228,7 +228,7 @@ def watch_clock(node: Node, on_stop: Callable[[str], None]) -> None:
         if silent > timeout:
             state["done"] = True
             on_stop(f"/sim_clock stopped: no /clock for {silent:.1f} s (clock_timeout_s {timeout:g})")
-    node.create_subscription(Clock, "/clock", on_clock, RELIABLE)
+    node.create_subscription(Clock, "/clock", on_clock, RELIABLE, raw=True)
     node.create_timer(0.1, check, clock=RclClock(clock_type=ClockType.STEADY_TIME))
 
 

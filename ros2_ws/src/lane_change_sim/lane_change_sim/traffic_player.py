@@ -21,6 +21,7 @@ from policy_tools.defaults import data_dir
 from policy_tools.scenes import load_scene
 from sim_bridge.core.scene_run import SceneConfig, bodies, scene_dt
 from sim_bridge.core.traffic import BACKGROUNDS, Background
+from sim_bridge.recording.cdr import leading_time_ns
 
 from .common import (
     LATCHED,
@@ -32,6 +33,7 @@ from .common import (
     from_odometry,
     run,
     status_msg,
+    step_at,
     step_of,
     stop_on_run_end,
     to_odometry,
@@ -66,7 +68,7 @@ class TrafficPlayer(Node):
         self.sent: dict[int, list] = {}  # step -> the messages of that step (repeated when the clock repeats it)
         self.clock_k = -1
         self.exit_code = None
-        self.create_subscription(Clock, "/clock", self._on_clock, RELIABLE)
+        self.create_subscription(Clock, "/clock", self._on_clock, RELIABLE, raw=True)  # its time read off the bytes
         if self.mode == "idm":
             for r in ROLES:
                 self.create_subscription(Odometry, f"/{r}/odom", lambda m, r=r: self._on_modelled(r, m), RELIABLE)
@@ -76,8 +78,8 @@ class TrafficPlayer(Node):
         self.modelled[role][step_of(m.header.stamp, self.dt_ns)] = m
         self._publish()
 
-    def _on_clock(self, msg: Clock) -> None:
-        k = step_of(msg.clock, self.dt_ns)
+    def _on_clock(self, data: bytes) -> None:
+        k = step_at(leading_time_ns(data), self.dt_ns)
         if k in self.sent:  # the clock repeats a step while it waits: repeat the answer
             for pub, m in self.sent[k]:
                 pub.publish(m)

@@ -28,7 +28,7 @@ from std_msgs.msg import String
 from sim_bridge.core.human import HumanParams, fallback_command
 from sim_bridge.core.scenario import InitialConditions
 from sim_bridge.core.vehicle import VehicleState, make_vehicle
-from sim_bridge.recording.cdr import accel_view
+from sim_bridge.recording.cdr import accel_view, leading_time_ns
 
 from .common import (
     LATCHED,
@@ -72,7 +72,7 @@ class VehicleDynamics(Node):
         self.odom_pub = self.create_publisher(Odometry, "odom", RELIABLE)
         self.accel_pub = self.create_publisher(AccelStamped, "accel", RELIABLE)
         self.create_subscription(String, "/run/initial_conditions", self._on_initial, LATCHED)
-        self.create_subscription(Clock, "/clock", self._on_clock, RELIABLE)
+        self.create_subscription(Clock, "/clock", self._on_clock, RELIABLE, raw=True)  # its time read off the bytes
         self.create_subscription(AccelStamped, "cmd", self._on_cmd, RELIABLE, raw=True)  # read by accel_view
         self.status_pub = self.create_publisher(DiagnosticArray, "driver_status", RELIABLE)
         self.other_k, self.other_at = -1, 0.0  # the other vehicle's latest state: the driver needs both
@@ -100,8 +100,8 @@ class VehicleDynamics(Node):
         self.model = make_vehicle(self.model_kind, start)
         self._maybe_publish()
 
-    def _on_clock(self, msg: Clock) -> None:
-        k = step_of(msg.clock, self.dt_ns)
+    def _on_clock(self, data: bytes) -> None:
+        k = step_at(leading_time_ns(data), self.dt_ns)
         self.clock_k = max(self.clock_k, k)
         if k == self.published and self.last is not None:
             for pub, m in zip((self.odom_pub, self.accel_pub), self.last):
