@@ -286,7 +286,9 @@ def test_a_second_run_on_the_same_domain_is_refused(tmp_path):
     """Two runs started on one ROS_DOMAIN_ID: the second stops at start with a message naming the domain
     and publishes nothing; the first completes as it would alone."""
     env = ros_env()
-    first = subprocess.Popen(["bash", str(SCRIPT), "--seed", "7", "--no-rrd", "--start-delay", "4",
+    # paced to the wall clock, so that the first run is still going when the second looks (its lockstep can take
+    # under a second; the pacing does not change its result)
+    first = subprocess.Popen(["bash", str(SCRIPT), "--seed", "7", "--no-rrd", "--start-delay", "4", "--realtime", "1",
                               "--out", str(tmp_path / "a")], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                              text=True)
     deadline = time.monotonic() + 60

@@ -411,7 +411,9 @@ while [ -z "$status" ]; do
     fi
     if [ "$name" = sim_clock ]; then  # 20: a participant stopped answering; else the clock itself stopped
       sup=""; for j in "${!NAMES[@]}"; do [ "${NAMES[$j]}" = scenario_supervisor ] && sup=${PIDS[$j]}; done
-      if [[ " 0 10 11 12 20 " == *" $rc "* ]]; then  # the run's end (or a fault the clock found): let the supervisor write
+      if [[ " 0 10 11 12 20 " == *" $rc "* ]] && ! grep -qF '"node": "/scenario_supervisor"' "$OUT/logs/clock_fault.json" 2>/dev/null; then
+        # the run's end (or a fault the clock found in another node): let the supervisor write (not if it is the one
+        # that stopped answering: a stopped supervisor writes nothing)
         for _ in $(seq 1 30); do { [ -z "$sup" ] || ! kill -0 "$sup" 2>/dev/null; } && break; sleep 0.1; done
       fi
       if [ $rc = 20 ]; then  # the clock named who stopped answering; the supervisor reports it, unless it is the one
