@@ -5,13 +5,24 @@ import struct
 from typing import NamedTuple
 
 
+def _order(data: bytes) -> str:
+    """The struct byte order of a CDR message: its 4-byte encapsulation header's second byte is odd for little-endian."""
+    return "<" if len(data) > 1 and data[1] & 1 else ">"
+
+
+def _header(data: bytes) -> tuple[str, int, int]:
+    """Byte order, stamp (ns) and frame_id's length (with its NUL) of a message that starts with a std_msgs/Header."""
+    e = _order(data)
+    sec, nsec, n1 = struct.unpack_from(e + "iII", data, 4)
+    return e, sec * 1_000_000_000 + nsec, n1
+
+
 def leading_time_ns(data: bytes) -> int | None:
     """The builtin_interfaces/Time a message starts with (its std_msgs/Header's stamp, or /clock's time) in ns:
-    after the 4-byte encapsulation header (its second byte odd for little-endian), sec (int32) and nanosec
-    (uint32).  None when ``data`` is too short to hold them."""
+    after the encapsulation header, sec (int32) and nanosec (uint32).  None when ``data`` is too short to hold them."""
     if len(data) < 12:
         return None
-    sec, nsec = struct.unpack_from("<iI" if data[1] & 1 else ">iI", data, 4)
+    sec, nsec = struct.unpack_from(_order(data) + "iI", data, 4)
     return sec * 1_000_000_000 + nsec
 
 
@@ -33,9 +44,8 @@ def odometry_view(data: bytes) -> OdometryView:
     for the two 36-element covariances, which the simulator does not read).  Layout (offsets from the end of the
     encapsulation header, each field aligned to its size): header (stamp, frame_id), child_frame_id, pose (position
     3 doubles, orientation 4, covariance 36), twist (linear 3, angular 3, covariance 36)."""
-    e = "<" if len(data) > 1 and data[1] & 1 else ">"
     try:
-        sec, nsec, n1 = struct.unpack_from(e + "iII", data, 4)
+        e, stamp, n1 = _header(data)
         o = (12 + n1 + 3) & ~3  # child_frame_id's length
         (n2,) = struct.unpack_from(e + "I", data, 4 + o)
         child = str(data[8 + o:8 + o + n2 - 1], "utf-8")
@@ -44,7 +54,7 @@ def odometry_view(data: bytes) -> OdometryView:
         vx, vy = struct.unpack_from(e + "2d", data, 4 + p + 8 * (7 + 36))
     except (struct.error, UnicodeDecodeError) as exc:
         raise ValueError(f"not a CDR nav_msgs/msg/Odometry ({len(data)} bytes): {exc}") from None
-    return OdometryView(sec * 1_000_000_000 + nsec, child, x, y, qz, qw, vx, vy)
+    return OdometryView(stamp, child, x, y, qz, qw, vx, vy)
 
 
 class AccelView(NamedTuple):
@@ -58,16 +68,9 @@ class AccelView(NamedTuple):
 def accel_view(data: bytes) -> AccelView:
     """An AccelStamped's :class:`AccelView` off its CDR bytes: header (stamp, frame_id), then accel.linear (3
     doubles, aligned to 8) and accel.angular."""
-    e = "<" if len(data) > 1 and data[1] & 1 else ">"
     try:
-        sec, nsec, n1 = struct.unpack_from(e + "iII", data, 4)
+        e, stamp, n1 = _header(data)
         ax, ay = struct.unpack_from(e + "2d", data, 4 + ((12 + n1 + 7) & ~7))
     except struct.error as exc:
         raise ValueError(f"not a CDR geometry_msgs/msg/AccelStamped ({len(data)} bytes): {exc}") from None
-    return AccelView(sec * 1_000_000_000 + nsec, ax, ay)
-
-
-def holds_any(data: bytes, words: tuple[bytes, ...]) -> bool:
-    """Whether any of ``words`` occurs in the serialised message: a CDR string is its UTF-8 bytes, so a message
-    holding one of them as a field's value passes (then deserialise it to be sure), and one that fails holds none."""
-    return any(w in data for w in words)
+    return AccelView(stamp, ax, ay)

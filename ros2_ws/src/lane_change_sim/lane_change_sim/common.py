@@ -31,7 +31,7 @@ from std_msgs.msg import String
 from policy_tools.lifetime import die_with_parent
 from sim_bridge.core.traffic import Body
 from sim_bridge.core.vehicle import VehicleState
-from sim_bridge.recording.cdr import AccelView, OdometryView, holds_any
+from sim_bridge.recording.cdr import AccelView, OdometryView
 
 #: reliable, keep-last 1000: replies from several publishers on one topic must not overwrite each other, and
 #: observers (recorder, viewer) may fall behind the lockstep by up to 1000 steps without losing a message
@@ -234,8 +234,9 @@ def watch_clock(node: Node, on_stop: Callable[[str], None]) -> None:
 
 def run_end(data: bytes) -> str | None:
     """The end state (one of ``END_STATES``) a serialised status reports, or None: only a message holding one of
-    their names is deserialised (the supervisor's status comes every step, the end once)."""
-    if not holds_any(data, _END_WORDS):
+    their names is deserialised (the supervisor's status comes every step, the end once; a CDR string is its UTF-8
+    bytes, so a status holding an end state always passes)."""
+    if not any(w in data for w in _END_WORDS):
         return None
     from rclpy.serialization import deserialize_message
 
