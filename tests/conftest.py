@@ -9,10 +9,13 @@ from pathlib import Path
 
 import pytest
 
+REPO = Path(__file__).resolve().parent.parent
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
-
-REPO = Path(__file__).resolve().parent.parent
+# the tests' own participants announce themselves as often as the nodes of run_scenario.sh's runs do (every 0.5 s,
+# not 3 s): a run's nodes, joining after a test's listener, then hear of it within the run's start hold
+os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO / "ros2_ws" / "src" / "lane_change_sim" / "config"
+                                                            / "fastdds_local.xml"))
 DATA = Path(os.environ.get("LANE_CHANGE_DATA", REPO.parent / "shared" / "data"))
 
 

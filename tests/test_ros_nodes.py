@@ -282,6 +282,46 @@ def test_a_dying_supervisor_or_clock_is_a_fault_not_a_success(tmp_path, node, si
     assert not node_processes()
 
 
+def test_a_runs_nodes_start_once_the_clock_joined_and_announce_every_half_second(tmp_path):
+    """run_scenario.sh starts the clock alone and the other nodes once it has joined the domain (their imports then
+    overlap its check of the domain, not its own imports), and, with no Fast DDS profile set, gives every node
+    config/fastdds_local.xml: participants announce themselves every 0.5 s (Fast DDS's default, 3 s, kept a node
+    that joined after another waiting up to 3 s to hear of it)."""
+    import xml.etree.ElementTree as ET
+
+    from ros_helpers import node_pid
+
+    env = ros_env()
+    env.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)  # as a user's shell has it
+    out = tmp_path / "run"
+    p = subprocess.Popen(["bash", str(SCRIPT), "--seed", "7", "--duration", "2", "--realtime", "1", "--no-record",
+                          "--out", str(out)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not (out / "logs" / ".moving").exists() and time.monotonic() < deadline and p.poll() is None:
+            time.sleep(0.05)
+        profiles = {}
+        for name in ("/sim_clock", "/lkv/vehicle_dynamics", "/scenario_supervisor"):
+            pid = node_pid(env["ROS_DOMAIN_ID"], name)
+            assert pid is not None, (name, p.stderr.read() if p.poll() is not None else "running")
+            environ = dict(kv.split("=", 1) for kv in Path(f"/proc/{pid}/environ").read_text().split("\0") if "=" in kv)
+            profiles[name] = environ.get("FASTRTPS_DEFAULT_PROFILES_FILE")
+        assert p.wait(timeout=60) == 11, p.stderr.read()  # timeout: seed 7's lane change takes 5.1 s, not 2
+    finally:
+        if p.poll() is None:
+            p.kill()
+    shipped = REPO / "ros2_ws" / "src" / "lane_change_sim" / "config" / "fastdds_local.xml"
+    assert {Path(f).resolve() for f in profiles.values() if f} == {shipped} and all(profiles.values()), profiles
+    ns = {"d": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
+    period = ET.parse(shipped).find(".//d:participant/d:rtps/d:builtin/d:discovery_config/d:leaseAnnouncement", ns)
+    assert int(period.find("d:sec", ns).text) + int(period.find("d:nanosec", ns).text) * 1e-9 == 0.5
+    # the launcher creates each node's log as it starts it: none before the clock's mark that it joined the domain
+    joined = (out / "logs" / ".clock_joined").stat().st_mtime
+    started = {f.name: f.stat().st_mtime for f in (out / "logs").glob("*.log")
+               if f.name not in ("sim_clock.log", "prepare.log")}  # prepare.log: the policies, before the clock
+    assert len(started) == 5 and all(t >= joined for t in started.values()), (joined, started)
+
+
 def test_a_second_run_on_the_same_domain_is_refused(tmp_path):
     """Two runs started on one ROS_DOMAIN_ID: the second stops at start with a message naming the domain
     and publishes nothing; the first completes as it would alone."""

@@ -175,9 +175,11 @@ export RCUTILS_COLORIZED_OUTPUT=0
 HERE="$(cd "$(dirname "$0")" && pwd)"
 REPO="$(cd "$HERE/../.." && pwd)"
 PARAMS="${PARAMS_FILE:-$HERE/../src/lane_change_sim/config/lane_change_sim.yaml}"
-if [ "${NETWORK:-0}" = 1 ]; then  # a lost reliable sample is resent after a heartbeat: every 50 ms, not 3 s
-  export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$HERE/../src/lane_change_sim/config/fastdds_network.xml}"
-fi
+# Fast DDS timings (unless a profile is set already): participants announce themselves every 0.5 s, not 3 s (a
+# node joining after another waited up to 3 s to hear of it); with --network a lost reliable sample is also
+# resent after a heartbeat every 50 ms, not 3 s
+PROFILE=fastdds_local.xml; [ "${NETWORK:-0}" = 1 ] && PROFILE=fastdds_network.xml
+export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$HERE/../src/lane_change_sim/config/$PROFILE}"
 exe() {  # the command that runs executable $1
   if command -v ros2 >/dev/null 2>&1 && ros2 pkg prefix lane_change_sim >/dev/null 2>&1; then
     # what `ros2 run lane_change_sim $1` runs, started directly: signals and exit statuses are then the node's own
@@ -291,10 +293,14 @@ if want core; then  # the clock first: it makes sure no other run uses this ROS 
   start sim_clock sim_clock "${COMMON[@]}" -p "mode:=$MODE" -p "speed:=$SPEED" -p "t_max:=$DURATION" \
     -p "traffic:=$([ -n "$SCENE" ] && echo true || echo false)" \
     -p "hold_start_s:=$START_DELAY" -p "stats_file:=$OUT/clock_stats.json" -p "human:='$HUMAN'" \
-    -p "await_observers:='$AWAIT'" -p "ready_file:=$OUT/logs/.domain_checked" -p "fault_file:=$OUT/logs/clock_fault.json" \
+    -p "await_observers:='$AWAIT'" -p "joined_file:=$OUT/logs/.clock_joined" -p "ready_file:=$OUT/logs/.domain_checked" \
+    -p "fault_file:=$OUT/logs/clock_fault.json" \
     -p "moving_file:=$OUT/logs/.moving"
   CLOCK_PID=${PIDS[-1]}
-  # the other nodes start meanwhile and do their imports, but join the domain only once the clock has checked it
+  # the other nodes start once the clock has joined the domain, and do their imports while it checks the domain
+  # (on two cores, seven processes importing together held up the clock's own imports, and the check with them);
+  # they join the domain only once the clock has checked it
+  for _ in $(seq 1 200); do { [ -e "$OUT/logs/.clock_joined" ] || ! kill -0 "$CLOCK_PID" 2>/dev/null; } && break; sleep 0.05; done
   export LCS_START_AFTER="$OUT/logs/.domain_checked"
 fi
 RUN_TOPICS=/clock,/run/status,/run/initial_conditions,/lkv/odom,/lcv/odom,/lkv/accel,/lcv/accel,/lkv/cmd,/lcv/cmd

@@ -10,9 +10,22 @@
      answer timeout ends the run as a fault.  A 50 ms period (about one round trip of a slow link) repairs a
      loss within a few tens of milliseconds.  Heartbeats go out only while a sample is not yet acknowledged,
      so an idle or clean link carries almost none of them.  The ROS QoS of each topic (reliability, history,
-     depth, durability) still comes from the code; only these timings come from here. -->
+     depth, durability) still comes from the code; only these timings come from here.  The participants announce
+     themselves every 0.5 s, as in fastdds_local.xml (see there). -->
 <dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <profiles>
+    <participant profile_name="lane_change_sim_participant" is_default_profile="true">
+      <rtps>
+        <builtin>
+          <discovery_config>
+            <leaseAnnouncement>
+              <sec>0</sec>
+              <nanosec>500000000</nanosec>
+            </leaseAnnouncement>
+          </discovery_config>
+        </builtin>
+      </rtps>
+    </participant>
     <data_writer profile_name="lane_change_sim_network_writer" is_default_profile="true">
       <times>
         <heartbeatPeriod>

@@ -95,6 +95,11 @@ class SimClock(Node):
         self.last_tick = self.last_check = self.last_graph_check = time.monotonic()
         ready_file = declare(self, "ready_file", "", "a file created once the clock has made sure that no other run "
                                                     "uses this ROS domain ('' = none)")
+        joined_file = declare(self, "joined_file", "", "a file created once the clock has joined the ROS domain, as "
+                              "its check of the domain begins: a launcher starts the other nodes then, so that their "
+                              "imports overlap the check, not the clock's own ('' = none)")
+        if joined_file:
+            write_file(self, joined_file)
         refuse_a_second_run(self, "/clock", "sim_clock")
         if ready_file:
             write_file(self, ready_file)
@@ -278,9 +283,12 @@ class SimClock(Node):
                               + [f"/{o} (/observers/ready)" for o in sorted(self.awaited)])
             self._fault(f"{names} stopped answering at t = {self.k * self.dt:.2f} s (no reply for {waited:.1f} s)",
                         nodes, {"missing": ",".join(missing)})
-        elif time.monotonic() - max(self.last_tick, self.last_repeat) > 0.5:
+        elif time.monotonic() - max(self.last_tick, self.last_repeat) > (0.5 if self.all_answered else 0.1):
+            # repeat the step while waiting (late joiners, lost best-effort subscribers); every 0.1 s until every
+            # participant has answered step 0: each one gets step 0 only from a repeat (the first /clock went
+            # out before they joined), and its answer is lost while its writer has not matched this clock yet
             self.last_repeat = time.monotonic()
-            self._publish()  # repeat the step while waiting (late joiners, lost best-effort subscribers)
+            self._publish()
 
     def _owner(self, topic: str) -> str:
         """Who publishes ``topic``, to name in a fault: the graph's answer now if it names the nodes (at step 0 a
