@@ -322,6 +322,55 @@ def test_a_runs_nodes_start_once_the_clock_joined_and_announce_every_half_second
     assert len(started) == 5 and all(t >= joined for t in started.values()), (joined, started)
 
 
+@pytest.mark.parametrize("lkv_repeats, named", [(False, "/lkv/odom"), (True, "/run/status")])
+def test_a_vehicle_stopped_while_publishing_is_named_not_the_supervisor(tmp_path, lkv_repeats, named):
+    """A vehicle stopped in the middle of a publish reaches some readers and not others (seen once in the fault
+    matrix: the clock had the LKV's acceleration, the supervisor not): the clock then misses only the supervisor's
+    status.  The real clock here, the test's own node as both vehicles and both drivers, no supervisor: when the LKV
+    answers step 0 once and then not the clock's repeats, the clock names the LKV's vehicle (/lkv/odom); when both
+    answer every repeat, the supervisor (/run/status)."""
+    from geometry_msgs.msg import AccelStamped
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from ros_helpers import Spinning
+    from rosgraph_msgs.msg import Clock
+
+    env = ros_env()
+    fault = tmp_path / "fault.json"
+    clock = subprocess.Popen([Path(sys.executable).parent / "sim_clock", "--ros-args", "-p", "startup_timeout_s:=3.0",
+                              "-p", "hold_start_s:=0.0", "-p", f"fault_file:={fault}"], env=env,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    fake = Spinning()
+    fake._start("fake_participants", int(env["ROS_DOMAIN_ID"]))
+    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    pubs = {(r, t): fake.node.create_publisher(AccelStamped if t != "odom" else Odometry, f"/{r}/{t}", qos)
+            for r in ("lkv", "lcv") for t in ("odom", "accel", "cmd")}
+    answered = {"lkv": 0, "lcv": 0}
+
+    def on_clock(m: Clock) -> None:  # step 0's answers, stamped t = 0 like the clock's tick
+        for r in ("lkv", "lcv"):
+            if r == "lkv" and answered[r] and not lkv_repeats:
+                continue  # stopped after its first answer
+            answered[r] += 1
+            for (role, t), pub in pubs.items():
+                if role == r:
+                    msg = Odometry() if t == "odom" else AccelStamped()
+                    msg.header.stamp = m.clock
+                    pub.publish(msg)
+
+    fake.node.create_subscription(Clock, "/clock", on_clock, qos)
+    fake._spin_in_background()
+    try:
+        rc = clock.wait(timeout=60)
+    finally:
+        fake.close()
+        if clock.poll() is None:
+            clock.kill()
+    out = clock.stdout.read()
+    assert rc == 20 and answered["lcv"] > 3, (rc, answered, out)
+    assert f"({named})" in json.loads(fault.read_text())["fault"], out
+
+
 def test_a_second_run_on_the_same_domain_is_refused(tmp_path):
     """Two runs started on one ROS_DOMAIN_ID: the second stops at start with a message naming the domain
     and publishes nothing; the first completes as it would alone."""

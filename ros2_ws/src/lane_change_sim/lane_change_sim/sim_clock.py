@@ -86,6 +86,9 @@ class SimClock(Node):
         self.answer_s = {t: 0.0 for t in self.topics}  # wall time from each tick to each topic's answer, summed
         self.answer_n = {t: 0 for t in self.topics}
         self.accel_seen = {r: -1 for r in ROLES}
+        # when each vehicle's state and acceleration last came (repeats included): a live vehicle repeats its answer
+        # on each repeated step, a stopped one does not
+        self.heard = {f"{r}/{t}": 0.0 for r in ROLES for t in ("odom", "accel")}
         self.k = 0
         self.exit_code = None
         self.started = self.waiting_since = self.last_repeat = time.monotonic()
@@ -181,10 +184,13 @@ class SimClock(Node):
             self.get_logger().warning(f"step 0 waits for {name}, which is getting ready: {message}: {progress}")
 
     def _on_accel(self, role: str, t_ns: int | None) -> None:
+        self.heard[f"{role}/accel"] = time.monotonic()
         if t_ns is not None:
             self.accel_seen[role] = max(self.accel_seen[role], step_at(t_ns, self.dt_ns))
 
     def _answer(self, topic: str, t_ns: int | None) -> None:
+        if topic in self.heard:
+            self.heard[topic] = time.monotonic()
         if topic in self.seen and t_ns is not None:
             step = step_at(t_ns, self.dt_ns)
             if step == self.k > self.seen[topic] and self.k > 0:  # this step's first answer on the topic
@@ -278,6 +284,12 @@ class SimClock(Node):
             missing = list(dict.fromkeys([t for t in missing if t.endswith("/odom")] or missing))
             if "run/status" in missing:  # the supervisor judges a step once both vehicles' accelerations are in too
                 missing = [f"{r}/accel" for r in ROLES if self.accel_seen[r] < self.k] or missing
+            if missing == ["run/status"]:
+                # a vehicle stopped while it published reaches some readers, not others: this clock can have its
+                # state and acceleration while the supervisor lacks one.  A vehicle silent through this clock's
+                # repeats of the step (a live one answers each, every 0.5 s) is the one that stopped.
+                missing = [f"{r}/odom" for r in ROLES
+                           if now - max(self.heard[f"{r}/odom"], self.heard[f"{r}/accel"]) > 1.5] or missing
             nodes = [self._owner(t) for t in missing] + [f"/{o}" for o in sorted(self.awaited)]
             names = ", ".join([f"{n} ({'/' + t})" for n, t in zip(nodes, missing)]
                               + [f"/{o} (/observers/ready)" for o in sorted(self.awaited)])
