@@ -12,8 +12,9 @@ from __future__ import annotations
 import fcntl
 import os
 import sys
+import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
 
 
@@ -73,23 +74,36 @@ def configure_numba() -> None:
 
 
 @contextmanager
-def compile_lock() -> Iterator[None]:
-    """Held while a process compiles (or loads) the solver's kernels: two processes starting on an empty cache
-    (a test beside `policy-tools prepare`, two solves at once) compile them once, the second loads the first's.
-    An advisory lock on a file in numba's cache folder, released when its holder exits however it ends; no lock
-    where that folder cannot be written (each process then compiles on its own, as numba does)."""
-    folder = os.environ.get("NUMBA_CACHE_DIR")
+def held(lock_file: Path | None, waiting: Callable[[], None] | None = None) -> Iterator[None]:
+    """An advisory lock on ``lock_file`` (created if missing), released when its holder exits however it ends;
+    ``waiting()`` is called once if another process holds it.  The wait polls (0.1 s), so a signal ends it as it
+    would a sleep.  No lock where the file cannot be made (each process then goes on alone)."""
     try:
-        fd = os.open(Path(folder) / ".compile.lock", os.O_RDWR | os.O_CREAT, 0o644) if folder else -1
+        fd = os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o644) if lock_file else -1
     except OSError:
         fd = -1
     try:
-        if fd >= 0:
-            fcntl.flock(fd, fcntl.LOCK_EX)
+        while fd >= 0:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if waiting is not None:
+                    waiting()
+                    waiting = None
+                time.sleep(0.1)
         yield
     finally:
         if fd >= 0:
             os.close(fd)  # closing releases the lock
+
+
+def compile_lock() -> AbstractContextManager[None]:
+    """Held while a process compiles (or loads) the solver's kernels: two processes starting on an empty cache
+    (a test beside `policy-tools prepare`, two solves at once) compile them once, the second loads the first's.
+    A lock on a file in numba's cache folder (none without one: each process then compiles, as numba does)."""
+    folder = os.environ.get("NUMBA_CACHE_DIR")
+    return held(Path(folder) / ".compile.lock" if folder else None)
 
 
 def compiled(kernel: Callable, args: tuple) -> None:

@@ -11,6 +11,7 @@ import hashlib
 import json
 import math
 import os
+import sys
 from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
@@ -18,7 +19,7 @@ from typing import TYPE_CHECKING, Any, Callable
 import numpy as np
 
 from .version import __version__
-from .cache import policies_dir, writable
+from .cache import held, policies_dir, writable
 from .data.interactions import ExtractSettings, tpm_samples
 from .data.tracks import DataError
 from .mdp import MDPConfig
@@ -204,9 +205,18 @@ def default_policy(role: str, character: str = "", progress: bool = True, on_ite
     out = default_policy_file(role, character)
     if not out.is_file():
         writable(out.parent)  # before the solve, not after it
-        cfg = MDPConfig.load(config_path(role, character))
-        solve_to_policy(cfg, TPM.load(tpm_path(role)), tpm_path(role), progress, on_iteration).save(out)
+        # two processes that need it at once (two runs started on an empty cache) solve it once: the second waits
+        # for the first's file
+        with held(out.with_suffix(".lock"), lambda: _say_waiting(out, progress, on_iteration)):
+            if not out.is_file():
+                cfg = MDPConfig.load(config_path(role, character))
+                solve_to_policy(cfg, TPM.load(tpm_path(role)), tpm_path(role), progress, on_iteration).save(out)
     return out
+
+
+def _say_waiting(out: Path, progress: bool, on_iteration: OnIteration | None) -> None:
+    if progress or on_iteration is not None:
+        print(f"another process is solving {out.name}: waiting for it", file=sys.stderr, flush=True)
 
 
 def tpm_digest(tpm: TPM) -> str:

@@ -64,6 +64,44 @@ def test_one_cache_in_the_users_cache_folder(tmp_path):
     assert "NUMBA_CACHE_DIR" not in (REPO / "Makefile").read_text()
 
 
+def test_a_policy_another_process_is_solving_is_waited_for_not_solved_twice(tmp_path):
+    """Two processes needing the same default policy on an empty cache (two runs started at once) solve it once:
+    while one holds the policy's lock, `policy-tools prepare` says it waits for it and does not finish; once the
+    first has written the file and let go, prepare takes that file as it is (not rewritten, no solve of its own)."""
+    import shutil
+    import time
+
+    from policy_tools.cache import held
+    from policy_tools.defaults import default_policy
+
+    solved = default_policy("lcv", progress=False)  # the tests' own cache: the file the "first process" writes
+    env = plain_env(LANE_CHANGE_CACHE=str(tmp_path / "cache"), NUMBA_CACHE_DIR=str(numba_dir()))
+    out = tmp_path / "cache/policies" / solved.name
+    out.parent.mkdir(parents=True)
+    err = tmp_path / "stderr.txt"
+    with held(out.with_suffix(".lock")), open(err, "w") as f:
+        p = subprocess.Popen([BIN / "policy-tools", "prepare", "lcv"], env=env, stdout=subprocess.PIPE, stderr=f,
+                             text=True)
+        try:
+            deadline = time.monotonic() + 60
+            while "waiting for it" not in err.read_text() and p.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.1)
+            time.sleep(0.5)
+            assert p.poll() is None, err.read_text()
+            shutil.copyfile(solved, out)
+            stamp = out.stat().st_mtime_ns
+        except BaseException:
+            p.kill()
+            raise
+    stdout = p.communicate(timeout=60)[0]
+    said = err.read_text()
+    assert p.returncode == 0, said
+    assert f"another process is solving {out.name}: waiting for it" in said, said
+    assert "policy iteration" not in said, said  # no progress bar: no solve of its own
+    assert f"LCV: {out}" in stdout
+    assert out.stat().st_mtime_ns == stamp and out.read_bytes() == solved.read_bytes()
+
+
 def test_the_readme_line_completes_in_a_plain_shell_after_make_demo(tmp_path):
     env = plain_env()
     _prepared(env)
