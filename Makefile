@@ -25,8 +25,10 @@ $(STAMP): pyproject.toml
 demo: venv
 	$(BIN)/python -m sim_bridge.demo
 
+# Two pytest-xdist workers, a test module each at a time (the long ones first: tests/conftest.py); most tests wait
+# on their runs' processes, so two at once fill the two cores (each worker's runs on ROS domains of its own)
 test: venv
-	$(BIN)/python -m pytest -q --durations=30
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder --durations=30
 
 # Build the pip image on a private Docker engine and run it: one run and the compose set-up, checked against
 # the in-process core (docker/docker_test.sh; as root; prints a SKIP line and passes where no engine can start).

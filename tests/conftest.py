@@ -23,12 +23,28 @@ DATA = Path(os.environ.get("LANE_CHANGE_DATA", REPO.parent / "shared" / "data"))
 PREPARE = (["lkv", "lcv"], ["lkv=conservative", "lcv=conservative"], ["lkv=aggressive", "lcv=aggressive"])
 
 
+#: the test modules that take longest first (in this order; the others after them, as collected): `make test`
+#: runs two pytest-xdist workers, each module on one of them (`--dist loadfile`), and a worker takes the next
+#: module as it runs out, so the long ones go first and the short ones fill in at the end
+LONGEST_FIRST = ("test_ros_nodes", "test_faults", "test_outside_faults", "test_bad_input", "test_dask",
+                 "test_first_runs", "test_scenes_dds", "test_mdp_equations", "test_recording", "test_teleop",
+                 "test_human_likeness", "test_paper_claims")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))
+
+
 @pytest.fixture(scope="session", autouse=True)
 def policies_solved_in_the_background():
     """On a fresh clone the tests' first uses of the default and character policies solve them one after the
     other (about 80 s on 2 cores): `policy-tools prepare` solves them at the lowest priority while the first
-    tests run, on the CPU they leave idle.  A test that gets there first solves it itself (the writes are
-    atomic); the tests of solving on first use have caches of their own."""
+    tests run, on the CPU they leave idle (in the first xdist worker only).  A test that gets there first solves
+    it itself (the writes are atomic); the tests of solving on first use have caches of their own."""
+    if os.environ.get("PYTEST_XDIST_WORKER", "gw0") != "gw0":
+        yield
+        return
     tools = Path(sys.executable).parent / "policy-tools"
     script = " && ".join(f"{tools} prepare --quiet {' '.join(p)}" for p in PREPARE)
     job = subprocess.Popen(["nice", "-n", "19", "sh", "-c", script], stdout=subprocess.DEVNULL,

@@ -13,11 +13,23 @@ import rclpy
 from conftest import REPO
 
 SCRIPT = REPO / "ros2_ws" / "launch" / "run_scenario.sh"
-#: each ros_env() gets the next of 100 ROS domains (120-219), in a cycle that starts where this session's
+#: each ros_env() gets the next of this pytest process's ROS domains, in a cycle that starts where this session's
 #: ROS_DOMAIN_ID points.  They used to count up without end and passed 232 late in a long `make test` (how late
 #: depended on that ROS_DOMAIN_ID): the script then refused every run, and Fast DDS ends a process whose domain
 #: has no ports, exit 1 without an exception, which took pytest with it when a test's own node joined one.
-DOMAINS = range(120, 220)
+#: ``make test`` runs two pytest-xdist workers: they share the 100 domains 120-219, each a slice of its own, so
+#: that the runs of one never meet the other's.
+ALL_DOMAINS = range(120, 220)
+
+
+def worker_domains(worker: str = os.environ.get("PYTEST_XDIST_WORKER", "gw0"),
+                   workers: int = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))) -> range:
+    """The domains of xdist worker ``worker`` ("gw0", "gw1", ...) among ``workers`` (all of them without xdist)."""
+    i, n = int(worker.removeprefix("gw")), len(ALL_DOMAINS)
+    return ALL_DOMAINS[i * n // workers:(i + 1) * n // workers]
+
+
+DOMAINS = worker_domains()
 _domain = [int(os.environ.get("ROS_DOMAIN_ID", "100")) % len(DOMAINS)]
 
 
@@ -29,10 +41,31 @@ def ros_env() -> dict[str, str]:
 
 
 def node_processes() -> list[str]:
-    out = subprocess.run(["ps", "-ww", "-eo", "pid,args"], capture_output=True, text=True).stdout
+    """The node processes of this pytest process's runs still alive, as "pid command line": those on one of its
+    DOMAINS, or on none (a node started without ROS_DOMAIN_ID).  Another worker's runs are not its own."""
     names = ("sim_clock", "vehicle_dynamics", "_driver", "scenario_supervisor", "mcap_recorder", "rerun_bridge",
              "bag_player", "teleop_")
-    return [ln for ln in out.splitlines() if any(n in ln for n in names) and "--ros-args" in ln]
+    mine = {f"ROS_DOMAIN_ID={d}".encode() for d in DOMAINS}
+    found = []
+    for pid, cmd, env in _processes():
+        domain = next((v for v in env if v.startswith(b"ROS_DOMAIN_ID=")), None)
+        if "--ros-args" in cmd and any(n in cmd for n in names) and (domain is None or domain in mine):
+            found.append(f"{pid} {cmd}")
+    return found
+
+
+def _processes():
+    """(pid, command line, environment entries) of every process that can be read."""
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            env = (d / "environ").read_bytes().split(b"\0")
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+        except OSError:
+            continue
+        if cmd:
+            yield int(d.name), cmd, env
 
 
 class Spinning:
@@ -133,17 +166,8 @@ def assert_odometry_is_the_trace(odom: dict[str, dict[int, tuple]], direct: dict
 
 def run_processes(domain: str) -> list[tuple[int, str]]:
     """The processes started with ROS_DOMAIN_ID=domain (the run's nodes), as (pid, command line)."""
-    found = []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            env = (d / "environ").read_bytes().split(b"\0")
-            if f"ROS_DOMAIN_ID={domain}".encode() in env and b"--ros-args" in (d / "cmdline").read_bytes():
-                found.append((int(d.name), (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")))
-        except OSError:
-            continue
-    return found
+    entry = f"ROS_DOMAIN_ID={domain}".encode()
+    return [(pid, cmd) for pid, cmd, env in _processes() if entry in env and "--ros-args" in cmd]
 
 
 def node_pid(domain: str, ros_name: str) -> int | None:

@@ -573,7 +573,9 @@ def test_run_scenario_numbers(tmp_path, args, env, message):
     ("speed:=high", "/sim_clock: parameter 'speed' is 'high', expected a number"),
 ])
 def test_node_parameters(param, message):
-    env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": "202"}
+    from ros_helpers import ros_env  # the clock joins its domain before it reads its parameters
+
+    env = ros_env()
     r = subprocess.run([str(SIM_CLOCK), "--ros-args", "-p", param], capture_output=True, text=True, timeout=60, env=env)
     _expect(r, 2, message)
 

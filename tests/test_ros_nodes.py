@@ -19,6 +19,7 @@ from conftest import REPO
 
 rclpy = pytest.importorskip("rclpy", reason="ROS 2 (rclpy) is not installed: pip install -e '.[ros]'")
 from ros_helpers import (  # noqa: E402
+    DOMAINS,
     SCRIPT,
     Listener,
     assert_odometry_is_the_trace,
@@ -26,6 +27,7 @@ from ros_helpers import (  # noqa: E402
     node_processes,
     ros_env,
     run_script,
+    worker_domains,
 )
 
 @pytest.mark.parametrize("lkv,lcv,seed", [("sdp", "sdp", 7), ("idm", "gt", 3),
@@ -246,10 +248,15 @@ def test_two_hosts_over_a_veth(tmp_path, two_hosts):
 
 def test_the_tests_ros_domains_stay_in_the_ros_range():
     """ros_env() over a suite's worth of runs and more: every domain in [0, 232] (beyond, Fast DDS ends the
-    process that joins it, pytest included), and a run's domain differs from the 99 before it."""
+    process that joins it, pytest included), one of this worker's, and a run's domain differs from the ones of
+    its worker's previous len(DOMAINS) - 1 runs; the xdist workers' slices are disjoint and cover 120-219."""
     domains = [int(ros_env()["ROS_DOMAIN_ID"]) for _ in range(1000)]
-    assert all(0 <= d <= 232 for d in domains)
-    assert all(len(set(domains[i:i + 100])) == 100 for i in range(len(domains) - 100))
+    assert all(0 <= d <= 232 and d in DOMAINS for d in domains)
+    n = len(DOMAINS)
+    assert n >= 30 and all(len(set(domains[i:i + n])) == n for i in range(len(domains) - n))
+    for workers in (1, 2, 3):
+        slices = [set(worker_domains(f"gw{i}", workers)) for i in range(workers)]
+        assert sum(map(len, slices)) == 100 and set().union(*slices) == set(range(120, 220))
 
 
 @pytest.mark.parametrize("node, sig", [("scenario_supervisor", signal.SIGTERM), ("sim_clock", signal.SIGTERM)])
