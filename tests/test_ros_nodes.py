@@ -416,6 +416,29 @@ def test_a_process_whose_teardown_hangs_still_exits_with_its_code():
     assert time.monotonic() - t0 < 30  # the bound, not the sleep (imports take a few seconds under load)
 
 
+@pytest.mark.parametrize("closes_output, expected", [(False, 11), (True, 1)])
+def test_a_finished_node_whose_executor_hangs_on_shutdown_still_exits(closes_output, expected):
+    """A node that has finished (exit code 11 set, as a supervisor sets its run's) in a process whose executor's
+    shutdown then does not return (seen: a supervisor that had written its summary kept its launcher waiting):
+    the bound counts from the end of the spinning, not from the node's destruction, and the process exits with
+    the node's code; a node with an output to close (the recorder) that never got to its destruction exits 1,
+    so that its launcher completes the bag."""
+    code = ("import time, rclpy, lane_change_sim.common as c; c.TEARDOWN_S = 0.5\n"
+            "made = c.executor\n"
+            "class Stuck:  # the node's executor, but its shutdown does not return\n"
+            "    def __init__(self): self.ex = made()\n"
+            "    def __getattr__(self, name): return getattr(self.ex, name)\n"
+            "    def shutdown(self, *a, **k): time.sleep(60)\n"
+            "c.executor = Stuck\n"
+            "def make():\n"
+            "    n = rclpy.create_node('finished'); n.exit_code = 11; return n\n"
+            f"raise SystemExit(c.run(make, [], stop_while_making={not closes_output}))")
+    env = ros_env()
+    env.pop("LCS_LAUNCHER_PID", None)
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=40)
+    assert r.returncode == expected, (r.returncode, r.stderr)
+
+
 def test_a_crashed_node_whose_teardown_hangs_still_exits_1():
     """A node that crashes while being made, in a process whose rclpy shutdown then hangs: the bound ends the
     process with the crash's exit status 1, not 0 (the launcher would take a crash for a clean exit)."""

@@ -396,18 +396,20 @@ def _await_domain_check(stop: list[int]) -> None:
         time.sleep(0.02)
 
 
-#: once its node is destroyed (a recorder's bag closed), a process exits within this many seconds even if the
-#: middleware's teardown (the DDS participant and its threads) does not return: a driver started by hand once
-#: stayed after its run had ended, silent, in a make test (2026-12-22; not reproduced in 13 runs of its test since)
+#: once its node has stopped spinning, a process exits within this many seconds even if the middleware's teardown
+#: (the executor's, the node's destruction, the DDS participant and its threads) does not return: a driver started
+#: by hand once stayed after its run had ended, silent, in a make test (2026-12-22), and a supervisor that had
+#: written its run's summary kept the launcher waiting (2026-12-24, under the load of two test workers)
 TEARDOWN_S = 10.0
 
 
-def exit_within(seconds: float, code: int) -> None:
-    """End the process with ``code`` after ``seconds`` unless it has exited by then (a daemon timer)."""
+def exit_within(seconds: float, code: int | Callable[[], int]) -> None:
+    """End the process with ``code`` (or what ``code()`` gives then) after ``seconds`` unless it has exited by then
+    (a daemon timer)."""
     def end() -> None:
         sys.stdout.flush()
         sys.stderr.flush()
-        os._exit(code)
+        os._exit(code() if callable(code) else code)
 
     timer = threading.Timer(seconds, end)
     timer.daemon = True
@@ -419,8 +421,10 @@ def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_maki
     """rclpy main: spin until Ctrl-C, SIGTERM, SIGHUP or the node asks to stop; returns the node's exit code.
     A node started by run_scenario.sh (``LCS_LAUNCHER_PID``) gets SIGTERM when the script dies, however it died.
 
-    It is a process's main, not a call to embed: once the node is destroyed the process ends within
-    ``TEARDOWN_S`` whatever the caller does next.
+    It is a process's main, not a call to embed: once the node stops spinning the process ends within
+    ``TEARDOWN_S`` whatever the middleware or the caller does next; with the node's code, or 1 for a node that
+    did not get through its destruction and had an output to close (``stop_while_making=False``: the launcher
+    then completes the bag).
 
     ``before_joining`` is the part of the making that needs neither the node nor its parameters (imports, compiled
     kernels loaded from numba's cache, message schemas): it runs first, while the clock checks the domain, so that
@@ -483,6 +487,8 @@ def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_maki
         traceback.print_exc()
         crashed = True
     finally:
+        destroyed = node is None
+        exit_within(TEARDOWN_S, lambda: 1 if crashed or not (destroyed or stop_while_making) else code)
         if ex is not None:  # the executor lets go of the node before it is destroyed (Jazzy's order)
             try:
                 ex.remove_node(node)
@@ -492,7 +498,7 @@ def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_maki
         if node is not None:
             node.destroy_node()  # it may still find a fault (a recorder whose disk is full as it closes the bag)
             code = getattr(node, "exit_code", None) or code
-        exit_within(TEARDOWN_S, 1 if crashed else code)
+            destroyed = True
         if rclpy.ok():
             rclpy.try_shutdown()
     if crashed:  # exit 1 (as for any uncaught exception) at once: the interpreter's teardown of what the node had
