@@ -38,15 +38,18 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
 
 @pytest.fixture(scope="session", autouse=True)
 def policies_solved_in_the_background():
-    """On a fresh clone the tests' first uses of the default and character policies solve them one after the
-    other (about 80 s on 2 cores): `policy-tools prepare` solves them at the lowest priority while the first
-    tests run, on the CPU they leave idle (in the first xdist worker only).  A test that gets there first solves
-    it itself (the writes are atomic); the tests of solving on first use have caches of their own."""
+    """On a fresh clone the tests' first uses of the default and character policies solve them (about 80 s on 2
+    cores).  The neutral pair, which most networked tests use from their first run on, is solved before any test
+    starts (by the first worker to get there: the other waits for its files), so that no run's time-out counts a
+    solve; the characters are solved by `policy-tools prepare` at the lowest priority while the tests run, on the
+    CPU they leave idle (in the first xdist worker only).  A test that gets to one first waits for that solve or
+    makes it; the tests of solving on first use have caches of their own."""
+    tools = Path(sys.executable).parent / "policy-tools"
+    subprocess.run([tools, "prepare", "--quiet", *PREPARE[0]], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     if os.environ.get("PYTEST_XDIST_WORKER", "gw0") != "gw0":
         yield
         return
-    tools = Path(sys.executable).parent / "policy-tools"
-    script = " && ".join(f"{tools} prepare --quiet {' '.join(p)}" for p in PREPARE)
+    script = " && ".join(f"{tools} prepare --quiet {' '.join(p)}" for p in PREPARE[1:])
     job = subprocess.Popen(["nice", "-n", "19", "sh", "-c", script], stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL, start_new_session=True)
     yield
