@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -37,25 +36,20 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
 
 
 @pytest.fixture(scope="session", autouse=True)
-def policies_solved_in_the_background():
+def policies_and_kernels_made_first() -> None:
     """On a fresh clone the tests' first uses of the default and character policies solve them (about 80 s on 2
-    cores).  The neutral pair, which most networked tests use from their first run on, is solved before any test
-    starts (by the first worker to get there: the other waits for its files), so that no run's time-out counts a
-    solve; the characters are solved by `policy-tools prepare` at the lowest priority while the tests run, on the
-    CPU they leave idle (in the first xdist worker only).  A test that gets to one first waits for that solve or
-    makes it; the tests of solving on first use have caches of their own."""
+    cores, plus the solver's compilation) and the first GT driver compiles the game's kernels: all of it is made
+    before any test starts, by the first xdist worker to get there (the other waits for its files, under the
+    policies' and the compile lock), so that no run's time-out or fault bound counts a solve or a compilation.
+    (It was done at the lowest priority beside the first tests: with two workers the CPU is seldom idle, and a
+    GT driver waiting for the compile lock held by that starved process timed its run out.)  The tests of solving
+    on first use have caches of their own."""
     tools = Path(sys.executable).parent / "policy-tools"
-    subprocess.run([tools, "prepare", "--quiet", *PREPARE[0]], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    if os.environ.get("PYTEST_XDIST_WORKER", "gw0") != "gw0":
-        yield
-        return
-    script = " && ".join(f"{tools} prepare --quiet {' '.join(p)}" for p in PREPARE[1:])
-    job = subprocess.Popen(["nice", "-n", "19", "sh", "-c", script], stdout=subprocess.DEVNULL,
-                           stderr=subprocess.DEVNULL, start_new_session=True)
-    yield
-    if job.poll() is None:
-        os.killpg(job.pid, signal.SIGKILL)
-    job.wait()
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    for pair in PREPARE:
+        subprocess.run([tools, "prepare", "--quiet", *pair], **quiet)
+    subprocess.run([sys.executable, "-c", "import policy_tools; from sim_bridge.core.drivers import load_gt_kernels; "
+                    "load_gt_kernels()"], **quiet)
 
 
 @pytest.fixture(scope="session")
