@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -54,7 +55,7 @@ def node_processes() -> list[str]:
     return found
 
 
-def _processes():
+def _processes() -> Iterator[tuple[int, str, list[bytes]]]:
     """(pid, command line, environment entries) of every process that can be read."""
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
