@@ -18,8 +18,8 @@ os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO / "ros2_ws" / "
 DATA = Path(os.environ.get("LANE_CHANGE_DATA", REPO.parent / "shared" / "data"))
 
 
-#: the cached policies the tests use (neutral, then the characters of Figs. 6-9), as `policy-tools prepare` takes them
-PREPARE = (["lkv", "lcv"], ["lkv=conservative", "lcv=conservative"], ["lkv=aggressive", "lcv=aggressive"])
+#: the default policies most networked tests use from their first run on, as `policy-tools prepare` takes them
+NEUTRAL = ["lkv", "lcv"]
 
 
 #: the test modules that take longest first (in this order; the others after them, as collected): `make test`
@@ -37,17 +37,17 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
 
 @pytest.fixture(scope="session", autouse=True)
 def policies_and_kernels_made_first() -> None:
-    """On a fresh clone the tests' first uses of the default and character policies solve them (about 80 s on 2
-    cores, plus the solver's compilation) and the first GT driver compiles the game's kernels: all of it is made
+    """On a fresh clone the networked tests' first runs would solve the neutral default policies (about 40 s on 2
+    cores, plus the solver's compilation) and the first GT driver would compile the game's kernels: both are made
     before any test starts, by the first xdist worker to get there (the other waits for its files, under the
-    policies' and the compile lock), so that no run's time-out or fault bound counts a solve or a compilation.
-    (It was done at the lowest priority beside the first tests: with two workers the CPU is seldom idle, and a
-    GT driver waiting for the compile lock held by that starved process timed its run out.)  The tests of solving
-    on first use have caches of their own."""
+    policy's and the compile lock), so that no run's time-out or fault bound counts a solve or a compilation.
+    The character policies (Figs. 6-11, test_paper_claims only, about 110 s) are solved where first used, while
+    the other worker goes on.  (They were all solved at the lowest priority beside the first tests: with two
+    workers the CPU is seldom idle, and a GT driver waiting for the compile lock held by that starved process timed
+    its run out.)  The tests of solving on first use have caches of their own."""
     tools = Path(sys.executable).parent / "policy-tools"
     quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
-    for pair in PREPARE:
-        subprocess.run([tools, "prepare", "--quiet", *pair], **quiet)
+    subprocess.run([tools, "prepare", "--quiet", *NEUTRAL], **quiet)
     subprocess.run([sys.executable, "-c", "import policy_tools; from sim_bridge.core.drivers import load_gt_kernels; "
                     "load_gt_kernels()"], **quiet)
 
