@@ -398,8 +398,8 @@ def _await_domain_check(stop: list[int]) -> None:
 
 #: once its node has stopped spinning, a process exits within this many seconds even if the middleware's teardown
 #: (the executor's, the node's destruction, the DDS participant and its threads) does not return: a driver started
-#: by hand once stayed after its run had ended, silent, in a make test (2026-12-22), and a supervisor that had
-#: written its run's summary kept the launcher waiting (2026-12-24, under the load of two test workers)
+#: by hand once stayed after its run had ended, silent, in a make test (2026-12-22), and a run whose summary was
+#: written never ended, its launcher waiting for the supervisor's exit (2026-12-24, two test workers' load)
 TEARDOWN_S = 10.0
 
 
