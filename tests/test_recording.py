@@ -473,3 +473,64 @@ def test_recorder_closes_the_bag_on_a_signal(tmp_path, sig):
     from policy_tools.data.bag import BagMessage, decode
 
     assert decode(BagMessage("/test/chatter", "std_msgs/msg/String", 0, data[-1])).data == "n19"
+
+
+def test_the_recorder_reads_each_topic_once_and_ends_with_the_run(tmp_path):
+    """Each reader more is a delivery more per step (for its publisher and for the recorder): the recorder reads
+    /clock and /run/status once, as the launcher starts it (use_sim_time on), and takes the run's end, the stopped
+    clock and its time for messages without a stamp off those readers, even for topics ``include`` does not
+    record.  Before, it read /clock three times (its own, the clock watchdog's, use_sim_time's)."""
+    from builtin_interfaces.msg import Time
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rosgraph_msgs.msg import Clock
+    from std_msgs.msg import String
+
+    from lane_change_sim.common import OBSERVERS, RELIABLE, status_msg
+    from policy_tools.data.bag import read_bag
+
+    env = ros_env()
+    bag = tmp_path / "once"
+    rec = subprocess.Popen([str(Path(sys.executable).parent / "mcap_recorder"), "--ros-args", "-p", "use_sim_time:=true",
+                            "-p", f"out:={bag}", "-p", "include:=^/(test/|clock$)", "-p", "required_topics:=/test/chatter"],
+                           env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    os.environ["ROS_DOMAIN_ID"] = env["ROS_DOMAIN_ID"]
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node("run_stand_in", context=ctx)
+    clock = node.create_publisher(Clock, "/clock", RELIABLE)
+    status = node.create_publisher(DiagnosticArray, "/run/status", RELIABLE)
+    chatter = node.create_publisher(String, "/test/chatter", 10)
+    ready = []
+    node.create_subscription(String, "/observers/ready", lambda m: ready.append(m.data), OBSERVERS)
+    ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+
+    def readers(topic: str) -> int:
+        return sum(i.node_name == "mcap_recorder" for i in node.get_subscriptions_info_by_topic(topic))
+
+    try:
+        deadline = time.monotonic() + 30
+        while not ready or readers("/run/status") < 1:
+            assert time.monotonic() < deadline, "the recorder never reported ready"
+            clock.publish(Clock(clock=Time(sec=7, nanosec=500_000_000)))
+            status.publish(status_msg("scenario_supervisor", "running", "", 150, 50_000_000))
+            chatter.publish(String(data="hello"))
+            ex.spin_once(timeout_sec=0.1)
+        time.sleep(1.0)  # any reader the recorder makes late is known by now
+        assert (readers("/clock"), readers("/run/status"), readers("/test/chatter")) == (1, 1, 1)
+        chatter.publish(String(data="last"))
+        ex.spin_once(timeout_sec=0.2)
+        status.publish(status_msg("scenario_supervisor", "completed", "done", 151, 50_000_000))
+        assert rec.wait(timeout=20) == 0, rec.stderr.read()  # it ended with the run, by itself
+    finally:
+        if rec.poll() is None:
+            rec.kill()
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+    from policy_tools.data.bag import BagMessage, decode
+
+    msgs = list(read_bag(bag))
+    assert {m.topic for m in msgs} == {"/clock", "/test/chatter"}  # /run/status was read, not recorded
+    last = msgs[-1] if msgs[-1].topic == "/test/chatter" else [m for m in msgs if m.topic == "/test/chatter"][-1]
+    assert decode(BagMessage(last.topic, last.msgtype, 0, last.data)).data == "last"
+    assert last.log_time == 7_500_000_000  # String has no stamp: the latest /clock's time (0 without one)

@@ -191,10 +191,12 @@ END_STATES = ("collision", "completed", "timeout", "fault")
 _END_WORDS = tuple(s.encode() for s in END_STATES)
 
 
-def watch_clock(node: Node, on_stop: Callable[[str], None]) -> None:
+def watch_clock(node: Node, on_stop: Callable[[str], None], subscribe: bool = True) -> Callable[[bytes], None]:
     """Call ``on_stop(message)`` once when ``/clock``, seen at least once, has been silent for the node's
     ``clock_timeout_s`` wall seconds.  The clock publishes every step and repeats a step every 0.5 s while it
-    waits for an answer, so a silent clock has stopped (killed, stopped, or its host is gone)."""
+    waits for an answer, so a silent clock has stopped (killed, stopped, or its host is gone).  Returns the
+    handler of a /clock message (CDR bytes); ``subscribe=False`` leaves calling it to a node that reads /clock
+    itself (the recorder: one reader of each topic per process)."""
     from rclpy.clock import Clock as RclClock
     from rclpy.clock import ClockType
     from rosgraph_msgs.msg import Clock
@@ -228,8 +230,10 @@ def watch_clock(node: Node, on_stop: Callable[[str], None]) -> None:
         if silent > timeout:
             state["done"] = True
             on_stop(f"/sim_clock stopped: no /clock for {silent:.1f} s (clock_timeout_s {timeout:g})")
-    node.create_subscription(Clock, "/clock", on_clock, RELIABLE, raw=True)
+    if subscribe:
+        node.create_subscription(Clock, "/clock", on_clock, RELIABLE, raw=True)
     node.create_timer(0.1, check, clock=RclClock(clock_type=ClockType.STEADY_TIME))
+    return on_clock
 
 
 def run_end(data: bytes) -> str | None:
@@ -244,9 +248,16 @@ def run_end(data: bytes) -> str | None:
     return state if state in END_STATES else None
 
 
-def stop_on_run_end(node: Node) -> None:
+#: the topics (and their types) whose messages end a node's run (:func:`stop_on_run_end`)
+RUN_END_TOPICS = {"/run/status": "diagnostic_msgs/msg/DiagnosticArray",
+                  "/sim_clock/status": "diagnostic_msgs/msg/DiagnosticArray", "/clock": "rosgraph_msgs/msg/Clock"}
+
+
+def stop_on_run_end(node: Node, subscribe: bool = True) -> dict[str, Callable[[bytes], None]]:
     """Make ``node`` exit once the supervisor or the clock reports the end of the run (code 0), or once
-    the clock has stopped (code 20, the fault's code: it logs why)."""
+    the clock has stopped (code 20, the fault's code: it logs why).  Returns the handler of each of
+    ``RUN_END_TOPICS`` (CDR bytes in); ``subscribe=False`` leaves calling them to a node that reads those
+    topics itself."""
     def on_status(data: bytes) -> None:
         if run_end(data) and getattr(node, "exit_code", None) is None:
             node.exit_code = 0
@@ -255,9 +266,11 @@ def stop_on_run_end(node: Node) -> None:
         if getattr(node, "exit_code", None) is None:
             node.get_logger().error(f"{message}; ending")
             node.exit_code = EXIT_CODES["fault"]
-    node.create_subscription(DiagnosticArray, "/run/status", on_status, RELIABLE, raw=True)
-    node.create_subscription(DiagnosticArray, "/sim_clock/status", on_status, RELIABLE, raw=True)
-    watch_clock(node, on_clock_stop)
+    if subscribe:
+        node.create_subscription(DiagnosticArray, "/run/status", on_status, RELIABLE, raw=True)
+        node.create_subscription(DiagnosticArray, "/sim_clock/status", on_status, RELIABLE, raw=True)
+    on_clock = watch_clock(node, on_clock_stop, subscribe)
+    return dict(zip(RUN_END_TOPICS, (on_status, on_status, on_clock)))
 
 
 def report_ready(node: Node, is_ready: Callable[[], bool]) -> None:

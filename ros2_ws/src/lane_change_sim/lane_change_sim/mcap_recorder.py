@@ -3,7 +3,11 @@
 Topics are discovered as they appear (``include`` / ``exclude`` regular expressions), each subscribed
 with a QoS compatible with its publishers (reliable and transient-local where every publisher offers
 it), messages stored as received (CDR, not deserialised).  Log time is simulation time: the message's
-header stamp (or ``/clock``'s time) where it has one, else the node's ``use_sim_time`` clock.
+header stamp (or ``/clock``'s time) where it has one, else the time of the latest ``/clock`` received.
+One reader per topic: the run's end and a stopped clock are read off the recorded /run/status,
+/sim_clock/status and /clock (subscribed even where ``include`` leaves them out), and the node keeps
+no clock of its own (``use_sim_time`` is off whatever the launcher says): each reader more is a delivery
+more per step for the publisher and for this process.
 The run's initial conditions, every driver's ``driver_info`` (policy file and its sha256, the TPM's
 sha256, parameters) and the scenario's arguments go in as MCAP metadata records when they arrive.
 
@@ -28,12 +32,14 @@ import time
 from rclpy.clock import Clock as RclClock
 from rclpy.clock import ClockType
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.type_support import check_for_type_support
 
 from sim_bridge.recording.bag_writer import BagWriter, DiskFullError, header_stamp_ns, msgdef, qos_profile
+from sim_bridge.recording.cdr import leading_time_ns
 
-from .common import StartupError, declare, report_ready, run, stop_on_run_end
+from .common import RUN_END_TOPICS, StartupError, declare, report_ready, run, stop_on_run_end
 
 #: the exit status of a recorder whose disk is full (ENOSPC is 28)
 DISK_FULL = 28
@@ -64,7 +70,8 @@ def _load_run_types() -> None:
 
 class McapRecorder(Node):
     def __init__(self) -> None:
-        super().__init__("mcap_recorder")
+        # the latest /clock is the recorder's time: no second /clock reader for a node clock
+        super().__init__("mcap_recorder", parameter_overrides=[Parameter("use_sim_time", value=False)])
         out = declare(self, "out", "", "bag folder to create (metadata.yaml and the .mcap file)")
         include = declare(self, "include", ".*", "record topics matching this regular expression")
         exclude = declare(self, "exclude", r"^/(rosout|parameter_events)$", "but not those matching this one")
@@ -97,10 +104,11 @@ class McapRecorder(Node):
         self.last_flush_ns = 0
         self.dirty = False
         self.received = 0
+        self.sim_ns = 0  # the latest /clock's time (0 before the first, as a use_sim_time clock reads)
         steady = RclClock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(period, self._discover, clock=steady)
         self.create_timer(2.0, self._wall_flush, clock=steady)
-        stop_on_run_end(self)
+        self.run_end = stop_on_run_end(self, subscribe=False)  # fed by _on
         self._discover()
 
     def _qos(self, topic: str) -> tuple[QoSProfile, list[dict]]:
@@ -117,38 +125,48 @@ class McapRecorder(Node):
 
     def _discover(self) -> None:
         for topic, types in self.get_topic_names_and_types():
-            if topic in self.subs or not self.include.search(topic) or self.exclude.search(topic):
+            if topic in self.subs:
                 continue
-            if not self.get_publishers_info_by_topic(topic):
+            record = bool(self.include.search(topic)) and not self.exclude.search(topic)
+            watch = RUN_END_TOPICS.get(topic) in types
+            if not (record or watch) or not self.get_publishers_info_by_topic(topic):
                 continue
-            msgtype = types[0]
+            msgtype = RUN_END_TOPICS[topic] if watch else types[0]
             try:
                 cls = message_class(msgtype)
                 qos, described = self._qos(topic)
-                self.bag.add_topic(topic, msgtype, described)
+                if record:
+                    self.bag.add_topic(topic, msgtype, described)
             except (ImportError, AttributeError, KeyError) as exc:
                 self.get_logger().warning(f"not recording {topic}: {exc}")
                 self.subs[topic] = None
                 continue
-            self.subs[topic] = self.create_subscription(cls, topic, lambda data, t=topic, m=msgtype: self._on(t, m, data),
-                                                        qos, raw=True)
-            self.get_logger().info(f"recording {topic} ({msgtype})")
+            self.subs[topic] = self.create_subscription(
+                cls, topic, lambda data, t=topic, m=msgtype, r=record, w=watch: self._on(t, m, data, r, w), qos, raw=True)
+            if record:
+                self.get_logger().info(f"recording {topic} ({msgtype})")
 
     def _disk_full(self, exc: DiskFullError) -> None:
         if self.exit_code != DISK_FULL:
             self.get_logger().error(f"disk full: {exc.strerror}; recording stops")
             self.exit_code = DISK_FULL
 
-    def _on(self, topic: str, msgtype: str, data: bytes) -> None:
-        try:
-            self._record(topic, msgtype, data)
-        except DiskFullError as exc:
-            self._disk_full(exc)
+    def _on(self, topic: str, msgtype: str, data: bytes, record: bool, watch: bool) -> None:
+        if topic == "/clock" and watch:
+            t = leading_time_ns(data)
+            self.sim_ns = self.sim_ns if t is None else t
+        if record:
+            try:
+                self._record(topic, msgtype, data)
+            except DiskFullError as exc:
+                self._disk_full(exc)
+        if watch:
+            self.run_end[topic](data)
 
     def _record(self, topic: str, msgtype: str, data: bytes) -> None:
         if self.bag.closed or self.bag.failed:
             return
-        now = self.get_clock().now().nanoseconds
+        now = self.sim_ns
         t = header_stamp_ns(msgtype, data)
         self.bag.write(topic, t if t is not None else now, data)
         self.seen.add(topic)
