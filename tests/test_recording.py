@@ -491,7 +491,8 @@ def test_the_recorder_reads_each_topic_once_and_ends_with_the_run(tmp_path):
     env = ros_env()
     bag = tmp_path / "once"
     rec = subprocess.Popen([str(Path(sys.executable).parent / "mcap_recorder"), "--ros-args", "-p", "use_sim_time:=true",
-                            "-p", f"out:={bag}", "-p", "include:=^/(test/|clock$)", "-p", "required_topics:=/test/chatter"],
+                            "-p", f"out:={bag}", "-p", "include:=^/(test/|clock$)",
+                            "-p", "required_topics:=/test/chatter"],
                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     os.environ["ROS_DOMAIN_ID"] = env["ROS_DOMAIN_ID"]
     ctx = rclpy.context.Context()
@@ -534,3 +535,48 @@ def test_the_recorder_reads_each_topic_once_and_ends_with_the_run(tmp_path):
     last = msgs[-1] if msgs[-1].topic == "/test/chatter" else [m for m in msgs if m.topic == "/test/chatter"][-1]
     assert decode(BagMessage(last.topic, last.msgtype, 0, last.data)).data == "last"
     assert last.log_time == 7_500_000_000  # String has no stamp: the latest /clock's time (0 without one)
+
+
+def test_the_rerun_bridge_reads_each_topic_once_and_ends_with_the_run(tmp_path):
+    """The live viewer's bridge, as the launcher starts it (use_sim_time on), reads /clock, /run/status and
+    /sim_clock/status once each (the statuses' bytes go to the run's end, their messages to the view) and ends
+    with the run by itself.  Before, it read each of them twice."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rosgraph_msgs.msg import Clock
+
+    from lane_change_sim.common import RELIABLE, status_msg
+
+    env = ros_env()
+    bridge = subprocess.Popen([str(Path(sys.executable).parent / "rerun_bridge"), "--ros-args", "-p", "use_sim_time:=true",
+                               "-p", "sink:=save", "-p", f"out:={tmp_path / 'live.rrd'}"],
+                              env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    os.environ["ROS_DOMAIN_ID"] = env["ROS_DOMAIN_ID"]
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node("run_stand_in", context=ctx)
+    clock = node.create_publisher(Clock, "/clock", RELIABLE)
+    status = node.create_publisher(DiagnosticArray, "/run/status", RELIABLE)
+    clock_status = node.create_publisher(DiagnosticArray, "/sim_clock/status", RELIABLE)
+    ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+
+    def readers(topic: str) -> int:
+        return sum(i.node_name == "rerun_bridge" for i in node.get_subscriptions_info_by_topic(topic))
+
+    try:
+        deadline = time.monotonic() + 30
+        while min(readers(t) for t in ("/clock", "/run/status", "/sim_clock/status")) < 1:
+            assert time.monotonic() < deadline and bridge.poll() is None, "the bridge never subscribed"
+            clock.publish(Clock())
+            ex.spin_once(timeout_sec=0.1)
+        time.sleep(1.0)  # any reader the bridge makes late is known by now
+        assert (readers("/clock"), readers("/run/status"), readers("/sim_clock/status")) == (1, 1, 1)
+        status.publish(status_msg("scenario_supervisor", "running", "", 1, 50_000_000))
+        clock_status.publish(status_msg("sim_clock", "completed", "done", 1, 50_000_000))
+        assert bridge.wait(timeout=20) == 0, bridge.stderr.read()  # the clock's end status ended it
+    finally:
+        if bridge.poll() is None:
+            bridge.kill()
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+    assert (tmp_path / "live.rrd").stat().st_size > 0

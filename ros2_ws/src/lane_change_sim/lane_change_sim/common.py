@@ -15,7 +15,7 @@ import sys
 import threading
 import time
 import traceback
-from typing import Any, Callable
+from typing import Any, Callable, Collection
 
 import rclpy
 from builtin_interfaces.msg import Time
@@ -253,11 +253,11 @@ RUN_END_TOPICS = {"/run/status": "diagnostic_msgs/msg/DiagnosticArray",
                   "/sim_clock/status": "diagnostic_msgs/msg/DiagnosticArray", "/clock": "rosgraph_msgs/msg/Clock"}
 
 
-def stop_on_run_end(node: Node, subscribe: bool = True) -> dict[str, Callable[[bytes], None]]:
+def stop_on_run_end(node: Node, fed: Collection[str] = ()) -> dict[str, Callable[[bytes], None]]:
     """Make ``node`` exit once the supervisor or the clock reports the end of the run (code 0), or once
     the clock has stopped (code 20, the fault's code: it logs why).  Returns the handler of each of
-    ``RUN_END_TOPICS`` (CDR bytes in); ``subscribe=False`` leaves calling them to a node that reads those
-    topics itself."""
+    ``RUN_END_TOPICS`` (CDR bytes in); the topics in ``fed`` are read by the node itself, which calls their
+    handlers (one reader of a topic per process: each reader more is a delivery more per step)."""
     def on_status(data: bytes) -> None:
         if run_end(data) and getattr(node, "exit_code", None) is None:
             node.exit_code = 0
@@ -266,10 +266,10 @@ def stop_on_run_end(node: Node, subscribe: bool = True) -> dict[str, Callable[[b
         if getattr(node, "exit_code", None) is None:
             node.get_logger().error(f"{message}; ending")
             node.exit_code = EXIT_CODES["fault"]
-    if subscribe:
-        node.create_subscription(DiagnosticArray, "/run/status", on_status, RELIABLE, raw=True)
-        node.create_subscription(DiagnosticArray, "/sim_clock/status", on_status, RELIABLE, raw=True)
-    on_clock = watch_clock(node, on_clock_stop, subscribe)
+    for topic in ("/run/status", "/sim_clock/status"):
+        if topic not in fed:
+            node.create_subscription(DiagnosticArray, topic, on_status, RELIABLE, raw=True)
+    on_clock = watch_clock(node, on_clock_stop, subscribe="/clock" not in fed)
     return dict(zip(RUN_END_TOPICS, (on_status, on_status, on_clock)))
 
 

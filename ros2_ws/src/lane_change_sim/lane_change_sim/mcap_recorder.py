@@ -108,7 +108,7 @@ class McapRecorder(Node):
         steady = RclClock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(period, self._discover, clock=steady)
         self.create_timer(2.0, self._wall_flush, clock=steady)
-        self.run_end = stop_on_run_end(self, subscribe=False)  # fed by _on
+        self.run_end = stop_on_run_end(self, fed=RUN_END_TOPICS)  # fed by _on
         self._discover()
 
     def _qos(self, topic: str) -> tuple[QoSProfile, list[dict]]:

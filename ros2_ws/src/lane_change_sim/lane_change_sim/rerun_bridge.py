@@ -4,7 +4,8 @@
 gRPC stream it reads on ``grpc_port``), ``connect`` streams to a running viewer at ``url``, ``save``
 writes ``out`` (an ``.rrd`` file).  Subscribes to both vehicles' ``odom``, ``accel`` and ``cmd``, the
 run status and the initial conditions, and on a real scene every other vehicle of ``/traffic/vehicles``;
-stamps are simulation time (the ``sim_time`` timeline).
+stamps are simulation time (the ``sim_time`` timeline), read off the messages: the node keeps no
+``use_sim_time`` clock, and the run's end comes off its own readers of the statuses (one reader per topic).
 """
 from __future__ import annotations
 
@@ -14,11 +15,13 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.serialization import deserialize_message
 from std_msgs.msg import String
 
 from sim_bridge.recording.rerun_view import TOPICS, TRAFFIC_LIST, RunView, blueprint
 
-from .common import LATCHED, RELIABLE, StartupError, declare, report_ready, run, stop_on_run_end
+from .common import LATCHED, RELIABLE, RUN_END_TOPICS, StartupError, declare, report_ready, run, stop_on_run_end
 
 CLASSES = {"nav_msgs/msg/Odometry": Odometry, "geometry_msgs/msg/AccelStamped": AccelStamped,
            "diagnostic_msgs/msg/DiagnosticArray": DiagnosticArray, "std_msgs/msg/String": String}
@@ -26,7 +29,7 @@ CLASSES = {"nav_msgs/msg/Odometry": Odometry, "geometry_msgs/msg/AccelStamped": 
 
 class RerunBridge(Node):
     def __init__(self) -> None:
-        super().__init__("rerun_bridge")
+        super().__init__("rerun_bridge", parameter_overrides=[Parameter("use_sim_time", value=False)])
         import rerun as rr
 
         sink = declare(self, "sink", "save", "where the recording goes", choices=("spawn", "serve", "connect", "save"))
@@ -53,14 +56,23 @@ class RerunBridge(Node):
         self.view = RunView(self.rec)
         self.exit_code = None
         self.seen: set[str] = set()
+        statuses = {t for t, m in TOPICS.items() if RUN_END_TOPICS.get(t) == m}
+        self.run_end = stop_on_run_end(self, fed=statuses)
         for topic, msgtype in TOPICS.items():
             qos = LATCHED if topic == "/run/initial_conditions" else RELIABLE
-            self.create_subscription(CLASSES[msgtype], topic, lambda m, t=topic: self._on(t, m), qos)
+            if topic in statuses:  # its bytes to the run's end, the message to the view
+                cls = CLASSES[msgtype]
+                self.create_subscription(cls, topic, lambda d, t=topic, c=cls: self._on_raw(t, c, d), qos, raw=True)
+            else:
+                self.create_subscription(CLASSES[msgtype], topic, lambda m, t=topic: self._on(t, m), qos)
         self.scene = False  # a real scene: its traffic list is awaited, then each vehicle's odometry followed
         self.create_subscription(String, TRAFFIC_LIST, self._on_traffic, LATCHED)
         report_ready(self, lambda: self.seen >= set(TOPICS) - {"/sim_clock/status"}
                      and (not self.scene or TRAFFIC_LIST in self.seen))
-        stop_on_run_end(self)
+
+    def _on_raw(self, topic: str, cls: type, data: bytes) -> None:
+        self._on(topic, deserialize_message(data, cls))
+        self.run_end[topic](data)
 
     def _on(self, topic: str, msg) -> None:
         self.seen.add(topic)
