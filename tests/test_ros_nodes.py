@@ -123,6 +123,23 @@ LOSSY = {"delay": 0.020, "loss": 0.10}  # on each end of the veth, as `netem del
 LOSSY_LINK = Path(__file__).parent / "lossy_link.py"
 
 
+def _what_runs_in(ns: str, logs: Path) -> str:
+    """For a failure message: each process of namespace ``ns`` (its command, state and where each of its threads
+    waits in the kernel) and the logs under ``logs``, as they are while the processes still run."""
+    lines = []
+    for pid in _sh("ip", "netns", "pids", ns).stdout.split():
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()[:160]
+            state = next(ln for ln in Path(f"/proc/{pid}/status").read_text().splitlines() if ln.startswith("State"))
+            waits = sorted({(t / "wchan").read_text() for t in Path(f"/proc/{pid}/task").iterdir()})
+        except (OSError, StopIteration):
+            continue
+        lines.append(f"{pid} {state.split(None, 1)[1]} threads waiting in {waits}: {cmd}")
+    for log in sorted(logs.glob("*.log")):
+        lines.append(f"--- {log.name}:\n{log.read_text(errors='replace')[-2000:]}")
+    return "\n".join(lines)
+
+
 def _stop_everything_in(ns: str) -> None:
     """SIGTERM, then SIGKILL, to the processes this test started in namespace ``ns`` (by their pids)."""
     for sig in (signal.SIGTERM, signal.SIGKILL):
@@ -219,7 +236,13 @@ def test_two_hosts_over_a_veth(tmp_path, two_hosts):
     pa = start(host_a, "lkv", tmp_path / "a")
     pb = start(host_b, "core,lcv", tmp_path / "b")
     rc_b = pb.wait(timeout=120)
-    rc_a = pa.wait(timeout=30)
+    try:
+        rc_a = pa.wait(timeout=30)
+    except subprocess.TimeoutExpired:  # seen once in a two-worker suite: what host A's processes were doing
+        report = _what_runs_in(host_a, tmp_path / "a" / "logs")
+        pa.kill()
+        pytest.fail(f"host A's script did not end within 30 s of the core host's ({rc_b}):\n{report}\n"
+                    f"--- its stderr:\n{pa.communicate()[1][-2000:]}")
     wall = time.monotonic() - t0
     link = lossy.stop() if lossy else {}
     direct = run_one("sdp", "sdp", 5, ScenarioConfig(), keep_trace=True)
