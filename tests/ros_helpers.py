@@ -18,9 +18,14 @@ SCRIPT = REPO / "ros2_ws" / "launch" / "run_scenario.sh"
 #: ROS_DOMAIN_ID points.  They used to count up without end and passed 232 late in a long `make test` (how late
 #: depended on that ROS_DOMAIN_ID): the script then refused every run, and Fast DDS ends a process whose domain
 #: has no ports, exit 1 without an exception, which took pytest with it when a test's own node joined one.
-#: ``make test`` runs two pytest-xdist workers: they share the 100 domains 120-219, each a slice of its own, so
-#: that the runs of one never meet the other's.
-ALL_DOMAINS = range(120, 220)
+#: ``make test`` runs two pytest-xdist workers: they share the 99 domains 1-99, each a slice of its own, so that
+#: the runs of one never meet the other's.  A run started without ROS_DOMAIN_ID picks one of 100-199 for itself
+#: (run_scenario.sh, from its pid): the tests' domains stay out of that range (they were 120-219, and such a run
+#: of one worker once landed on the domain of the other's fault-matrix run, whose clean-up then killed its clock).
+#: (Domains 1-99 also keep Fast DDS's ports, 7650-32400, below the kernel's ephemeral ports.)
+ALL_DOMAINS = range(1, 100)
+#: the domains run_scenario.sh picks from when ROS_DOMAIN_ID is unset
+SCRIPT_DOMAINS = range(100, 200)
 
 
 def worker_domains(worker: str = os.environ.get("PYTEST_XDIST_WORKER", "gw0"),
@@ -42,15 +47,21 @@ def ros_env() -> dict[str, str]:
 
 
 def node_processes() -> list[str]:
-    """The node processes of this pytest process's runs still alive, as "pid command line": those on one of its
-    DOMAINS, or on none (a node started without ROS_DOMAIN_ID).  Another worker's runs are not its own."""
+    """The node processes of this pytest process's runs still alive, as "pid command line".  Under xdist: those
+    started by this worker (its PYTEST_XDIST_WORKER in their environment, whatever domain a run picked for itself);
+    another worker's runs are not its own.  Alone: those on one of its DOMAINS, on a domain a run picks for itself
+    (SCRIPT_DOMAINS) or on none (a node started without ROS_DOMAIN_ID)."""
     names = ("sim_clock", "vehicle_dynamics", "_driver", "scenario_supervisor", "mcap_recorder", "rerun_bridge",
              "bag_player", "teleop_")
-    mine = {f"ROS_DOMAIN_ID={d}".encode() for d in DOMAINS}
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    tag = f"PYTEST_XDIST_WORKER={worker}".encode()
+    mine = {f"ROS_DOMAIN_ID={d}".encode() for d in (*DOMAINS, *SCRIPT_DOMAINS)}
     found = []
     for pid, cmd, env in _processes():
+        if "--ros-args" not in cmd or not any(n in cmd for n in names):
+            continue
         domain = next((v for v in env if v.startswith(b"ROS_DOMAIN_ID=")), None)
-        if "--ros-args" in cmd and any(n in cmd for n in names) and (domain is None or domain in mine):
+        if (tag in env) if worker else (domain is None or domain in mine):
             found.append(f"{pid} {cmd}")
     return found
 

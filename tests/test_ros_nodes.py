@@ -21,6 +21,7 @@ rclpy = pytest.importorskip("rclpy", reason="ROS 2 (rclpy) is not installed: pip
 from ros_helpers import (  # noqa: E402
     DOMAINS,
     SCRIPT,
+    SCRIPT_DOMAINS,
     Listener,
     assert_odometry_is_the_trace,
     bag_odometry,
@@ -95,7 +96,7 @@ def test_mismatched_policy_stops_the_run_at_start(tmp_path):
     r = run_script(["--lcv", "gt", "--lkv", "idm", "--decision-dt", "0.07", "--out", str(tmp_path / "r2")], env, timeout=60)
     assert r.returncode == 2 and "decision_dt" in r.stderr
     m = re.search(r"this run uses ROS_DOMAIN_ID=(\d+)", r.stderr)
-    assert m and 100 <= int(m.group(1)) <= 199, r.stderr
+    assert m and int(m.group(1)) in SCRIPT_DOMAINS, r.stderr
     assert not node_processes()
 
 
@@ -272,14 +273,38 @@ def test_two_hosts_over_a_veth(tmp_path, two_hosts):
 def test_the_tests_ros_domains_stay_in_the_ros_range():
     """ros_env() over a suite's worth of runs and more: every domain in [0, 232] (beyond, Fast DDS ends the
     process that joins it, pytest included), one of this worker's, and a run's domain differs from the ones of
-    its worker's previous len(DOMAINS) - 1 runs; the xdist workers' slices are disjoint and cover 120-219."""
+    its worker's previous len(DOMAINS) - 1 runs; the xdist workers' slices are disjoint, cover 1-99 and leave out
+    the domains a run without ROS_DOMAIN_ID picks for itself (100-199)."""
     domains = [int(ros_env()["ROS_DOMAIN_ID"]) for _ in range(1000)]
     assert all(0 <= d <= 232 and d in DOMAINS for d in domains)
     n = len(DOMAINS)
     assert n >= 30 and all(len(set(domains[i:i + n])) == n for i in range(len(domains) - n))
     for workers in (1, 2, 3):
         slices = [set(worker_domains(f"gw{i}", workers)) for i in range(workers)]
-        assert sum(map(len, slices)) == 100 and set().union(*slices) == set(range(120, 220))
+        assert sum(map(len, slices)) == 99 and set().union(*slices) == set(range(1, 100))
+        assert not set().union(*slices) & set(SCRIPT_DOMAINS)
+
+
+def test_the_leftover_check_sees_this_workers_processes_only():
+    """node_processes() (the leftover check after a run) counts a process started by this xdist worker whatever
+    domain its run picked (one of the 100-199 a run without ROS_DOMAIN_ID takes), and not another worker's on the
+    same domain; alone (no xdist) it counts both."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+
+    def start(tag: str | None) -> subprocess.Popen:
+        env = {k: v for k, v in os.environ.items() if k != "PYTEST_XDIST_WORKER"}
+        env.update(ROS_DOMAIN_ID="150", **({"PYTEST_XDIST_WORKER": tag} if tag else {}))
+        return subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", "sim_clock", "--ros-args"], env=env)
+
+    mine, other = start(worker), start("gw99")
+    try:
+        time.sleep(0.5)
+        seen = {int(line.split()[0]) for line in node_processes()}
+        assert mine.pid in seen and (other.pid in seen) == (worker is None), (worker, seen)
+    finally:
+        for p in (mine, other):
+            p.kill()
+            p.wait()
 
 
 @pytest.mark.parametrize("node, sig", [("scenario_supervisor", signal.SIGTERM), ("sim_clock", signal.SIGTERM)])
