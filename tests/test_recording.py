@@ -2,6 +2,7 @@
 mid-run, replay onto DDS and the Rerun recording read back (the web viewer in a real browser: test_scenes_dds)."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -42,6 +43,30 @@ def _rosbags_read(bag: Path):
         conns = {c.topic: c for c in reader.connections}
         msgs = [(c.topic, t, reader.deserialize(d, c.msgtype), bytes(d)) for c, t, d in reader.messages()]
     return conns, msgs
+
+
+@contextlib.contextmanager
+def _stand_in_run(env: dict[str, str], observer: subprocess.Popen, name: str):
+    """A node of the test's own on ``env``'s domain standing in for a run's publishers, beside the ``observer``
+    process (node ``name``): yields (node, executor, readers), ``readers(topic)`` counting the observer's readers
+    of a topic; afterwards the observer, if still running, is killed."""
+    os.environ["ROS_DOMAIN_ID"] = env["ROS_DOMAIN_ID"]
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node("run_stand_in", context=ctx)
+    ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+
+    def readers(topic: str) -> int:
+        return sum(i.node_name == name for i in node.get_subscriptions_info_by_topic(topic))
+
+    try:
+        yield node, ex, readers
+    finally:
+        if observer.poll() is None:
+            observer.kill()
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
 
 
 def test_two_independent_readers_agree_with_the_run(recorded):
@@ -437,16 +462,10 @@ def test_recorder_closes_the_bag_on_a_signal(tmp_path, sig):
     rec = subprocess.Popen([str(Path(sys.executable).parent / "mcap_recorder"), "--ros-args", "-p", f"out:={bag}",
                             "-p", "required_topics:=/test/chatter"], env=env, stdout=subprocess.PIPE,
                            stderr=subprocess.PIPE, text=True)
-    os.environ["ROS_DOMAIN_ID"] = env["ROS_DOMAIN_ID"]
-    ctx = rclpy.context.Context()
-    rclpy.init(context=ctx)
-    node = rclpy.create_node("chatter", context=ctx)
-    pub = node.create_publisher(String, "/test/chatter", 10)
-    ready = []
-    node.create_subscription(String, "/observers/ready", lambda m: ready.append(m.data), OBSERVERS)
-    ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-    try:
+    with _stand_in_run(env, rec, "mcap_recorder") as (node, ex, _):
+        pub = node.create_publisher(String, "/test/chatter", 10)
+        ready = []
+        node.create_subscription(String, "/observers/ready", lambda m: ready.append(m.data), OBSERVERS)
         deadline = time.monotonic() + 30
         while not ready:
             assert time.monotonic() < deadline, "the recorder never reported ready"
@@ -458,11 +477,6 @@ def test_recorder_closes_the_bag_on_a_signal(tmp_path, sig):
         time.sleep(0.5)
         rec.send_signal(sig)
         assert rec.wait(timeout=20) == 0, rec.stderr.read()
-    finally:
-        if rec.poll() is None:
-            rec.kill()
-        node.destroy_node()
-        rclpy.shutdown(context=ctx)
     with (bag / "sig_0.mcap").open("rb") as f:
         reader = make_reader(f)
         assert reader.get_summary() is not None  # finished, not truncated
@@ -494,22 +508,12 @@ def test_the_recorder_reads_each_topic_once_and_ends_with_the_run(tmp_path):
                             "-p", f"out:={bag}", "-p", "include:=^/(test/|clock$)",
                             "-p", "required_topics:=/test/chatter"],
                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    os.environ["ROS_DOMAIN_ID"] = env["ROS_DOMAIN_ID"]
-    ctx = rclpy.context.Context()
-    rclpy.init(context=ctx)
-    node = rclpy.create_node("run_stand_in", context=ctx)
-    clock = node.create_publisher(Clock, "/clock", RELIABLE)
-    status = node.create_publisher(DiagnosticArray, "/run/status", RELIABLE)
-    chatter = node.create_publisher(String, "/test/chatter", 10)
-    ready = []
-    node.create_subscription(String, "/observers/ready", lambda m: ready.append(m.data), OBSERVERS)
-    ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-
-    def readers(topic: str) -> int:
-        return sum(i.node_name == "mcap_recorder" for i in node.get_subscriptions_info_by_topic(topic))
-
-    try:
+    with _stand_in_run(env, rec, "mcap_recorder") as (node, ex, readers):
+        clock = node.create_publisher(Clock, "/clock", RELIABLE)
+        status = node.create_publisher(DiagnosticArray, "/run/status", RELIABLE)
+        chatter = node.create_publisher(String, "/test/chatter", 10)
+        ready = []
+        node.create_subscription(String, "/observers/ready", lambda m: ready.append(m.data), OBSERVERS)
         deadline = time.monotonic() + 30
         while not ready or readers("/run/status") < 1:
             assert time.monotonic() < deadline, "the recorder never reported ready"
@@ -523,16 +527,11 @@ def test_the_recorder_reads_each_topic_once_and_ends_with_the_run(tmp_path):
         ex.spin_once(timeout_sec=0.2)
         status.publish(status_msg("scenario_supervisor", "completed", "done", 151, 50_000_000))
         assert rec.wait(timeout=20) == 0, rec.stderr.read()  # it ended with the run, by itself
-    finally:
-        if rec.poll() is None:
-            rec.kill()
-        node.destroy_node()
-        rclpy.shutdown(context=ctx)
     from policy_tools.data.bag import BagMessage, decode
 
     msgs = list(read_bag(bag))
     assert {m.topic for m in msgs} == {"/clock", "/test/chatter"}  # /run/status was read, not recorded
-    last = msgs[-1] if msgs[-1].topic == "/test/chatter" else [m for m in msgs if m.topic == "/test/chatter"][-1]
+    last = [m for m in msgs if m.topic == "/test/chatter"][-1]
     assert decode(BagMessage(last.topic, last.msgtype, 0, last.data)).data == "last"
     assert last.log_time == 7_500_000_000  # String has no stamp: the latest /clock's time (0 without one)
 
@@ -550,20 +549,10 @@ def test_the_rerun_bridge_reads_each_topic_once_and_ends_with_the_run(tmp_path):
     bridge = subprocess.Popen([str(Path(sys.executable).parent / "rerun_bridge"), "--ros-args", "-p", "use_sim_time:=true",
                                "-p", "sink:=save", "-p", f"out:={tmp_path / 'live.rrd'}"],
                               env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    os.environ["ROS_DOMAIN_ID"] = env["ROS_DOMAIN_ID"]
-    ctx = rclpy.context.Context()
-    rclpy.init(context=ctx)
-    node = rclpy.create_node("run_stand_in", context=ctx)
-    clock = node.create_publisher(Clock, "/clock", RELIABLE)
-    status = node.create_publisher(DiagnosticArray, "/run/status", RELIABLE)
-    clock_status = node.create_publisher(DiagnosticArray, "/sim_clock/status", RELIABLE)
-    ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-
-    def readers(topic: str) -> int:
-        return sum(i.node_name == "rerun_bridge" for i in node.get_subscriptions_info_by_topic(topic))
-
-    try:
+    with _stand_in_run(env, bridge, "rerun_bridge") as (node, ex, readers):
+        clock = node.create_publisher(Clock, "/clock", RELIABLE)
+        status = node.create_publisher(DiagnosticArray, "/run/status", RELIABLE)
+        clock_status = node.create_publisher(DiagnosticArray, "/sim_clock/status", RELIABLE)
         deadline = time.monotonic() + 30
         while min(readers(t) for t in ("/clock", "/run/status", "/sim_clock/status")) < 1:
             assert time.monotonic() < deadline and bridge.poll() is None, "the bridge never subscribed"
@@ -574,9 +563,4 @@ def test_the_rerun_bridge_reads_each_topic_once_and_ends_with_the_run(tmp_path):
         status.publish(status_msg("scenario_supervisor", "running", "", 1, 50_000_000))
         clock_status.publish(status_msg("sim_clock", "completed", "done", 1, 50_000_000))
         assert bridge.wait(timeout=20) == 0, bridge.stderr.read()  # the clock's end status ended it
-    finally:
-        if bridge.poll() is None:
-            bridge.kill()
-        node.destroy_node()
-        rclpy.shutdown(context=ctx)
     assert (tmp_path / "live.rrd").stat().st_size > 0
