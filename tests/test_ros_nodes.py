@@ -487,6 +487,27 @@ def test_a_finished_node_whose_executor_hangs_on_shutdown_still_exits(closes_out
     assert r.returncode == expected, (r.returncode, r.stderr)
 
 
+def test_a_finished_node_ends_its_process_without_the_interpreters_teardown():
+    """What runs after the interpreter's teardown (C++ static destructors, exit handlers registered in C) is out of
+    reach of run()'s bound, whose timer thread the interpreter has stopped by then: run() ends the process itself
+    once the node is destroyed and rclpy shut down, with the node's code, after the Python exit handlers (Rerun's
+    flush, teleop_keyboard's terminal).  Here a C exit handler that never returns (libc's pause) stands for a hung
+    middleware destructor: the process still exits, with code 11, and the Python handler has run."""
+    code = ("import atexit, ctypes, rclpy, lane_change_sim.common as c\n"
+            "libc = ctypes.CDLL('libc.so.6')\n"
+            "libc.on_exit(ctypes.cast(libc.pause, ctypes.c_void_p), None)  # exit() would wait here for a signal\n"
+            "atexit.register(print, 'python exit handler ran', flush=True)\n"
+            "def make():\n"
+            "    n = rclpy.create_node('finished'); n.exit_code = 11; return n\n"
+            "c.run(make, [])\n"
+            "print('run() returned')")
+    env = ros_env()
+    env.pop("LCS_LAUNCHER_PID", None)
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 11, (r.returncode, r.stderr)
+    assert r.stdout == "python exit handler ran\n", r.stdout
+
+
 def test_a_crashed_node_whose_teardown_hangs_still_exits_1():
     """A node that crashes while being made, in a process whose rclpy shutdown then hangs: the bound ends the
     process with the crash's exit status 1, not 0 (the launcher would take a crash for a clean exit)."""

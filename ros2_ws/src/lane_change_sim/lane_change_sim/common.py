@@ -7,6 +7,7 @@ twist in the vehicle frame ``<ns>/base_link`` as REP-105 asks.
 from __future__ import annotations
 
 import atexit
+import contextlib
 import json
 import math
 import os
@@ -15,7 +16,7 @@ import sys
 import threading
 import time
 import traceback
-from typing import Any, Callable, Collection
+from typing import Any, Callable, Collection, NoReturn
 
 import rclpy
 from builtin_interfaces.msg import Time
@@ -420,8 +421,9 @@ def exit_within(seconds: float, code: int | Callable[[], int]) -> None:
     """End the process with ``code`` (or what ``code()`` gives then) after ``seconds`` unless it has exited by then
     (a daemon timer)."""
     def end() -> None:
-        sys.stdout.flush()
-        sys.stderr.flush()
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(OSError, ValueError):
+                stream.flush()
         os._exit(code() if callable(code) else code)
 
     timer = threading.Timer(seconds, end)
@@ -429,15 +431,29 @@ def exit_within(seconds: float, code: int | Callable[[], int]) -> None:
     timer.start()
 
 
-def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_making: bool = True,
-        before_joining: Callable[[], None] | None = None) -> int:
-    """rclpy main: spin until Ctrl-C, SIGTERM, SIGHUP or the node asks to stop; returns the node's exit code.
-    A node started by run_scenario.sh (``LCS_LAUNCHER_PID``) gets SIGTERM when the script dies, however it died.
+def end_process(code: int) -> NoReturn:
+    """Run the exit handlers (``atexit``: Rerun's flush, logging's, teleop_keyboard's terminal), flush stdout and
+    stderr, and end the process with ``code`` at once, without the interpreter's teardown."""
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):  # a closed or broken pipe: nothing left to say
+            stream.flush()
+    os._exit(code)
 
-    It is a process's main, not a call to embed: once the node stops spinning the process ends within
-    ``TEARDOWN_S`` whatever the middleware or the caller does next; with the node's code, or 1 for a node that
-    did not get through its destruction and had an output to close (``stop_while_making=False``: the launcher
-    then completes the bag).
+
+def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_making: bool = True,
+        before_joining: Callable[[], None] | None = None) -> NoReturn:
+    """rclpy main: spin until Ctrl-C, SIGTERM, SIGHUP or the node asks to stop; then end the process with the
+    node's exit code.  A node started by run_scenario.sh (``LCS_LAUNCHER_PID``) gets SIGTERM when the script dies,
+    however it died.
+
+    It is a process's main, not a call to embed: it does not return.  Once the node stops spinning the process
+    ends within ``TEARDOWN_S`` whatever the middleware does; with the node's code, or 1 for a node that did not get
+    through its destruction and had an output to close (``stop_while_making=False``: the launcher then completes
+    the bag).  After the node's destruction and rclpy's shutdown (which deletes the DDS participant: its
+    shared-memory segments are gone then) the process ends with :func:`end_process`, not through the interpreter's
+    teardown: that took 0.45-0.75 s a node on an idle machine (seconds under load), and what runs in it (C++
+    static destructors, after the interpreter stopped its threads) is out of any timer's reach.
 
     ``before_joining`` is the part of the making that needs neither the node nor its parameters (imports, compiled
     kernels loaded from numba's cache, message schemas): it runs first, while the clock checks the domain, so that
@@ -457,7 +473,7 @@ def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_maki
         rclpy.init(args=argv if argv is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # malformed --ros-args
         print(f"error: {exc}", file=sys.stderr)
-        return EXIT_CODES["error"]
+        end_process(EXIT_CODES["error"])
     stop: list[int] = []
     making = [stop_while_making]
 
@@ -514,14 +530,7 @@ def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_maki
             destroyed = True
         if rclpy.ok():
             rclpy.try_shutdown()
-    if crashed:  # exit 1 (as for any uncaught exception) at once: the interpreter's teardown of what the node had
-        # built (a DDS participant's threads) took seconds under load, and the launcher's fault bounds count from
-        # the crash; the exit handlers still run (teleop_keyboard's puts the terminal back)
-        atexit._run_exitfuncs()
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(1)
-    return code
+    end_process(1 if crashed else code)  # a crash: exit 1, as for any uncaught exception
 
 
 def traffic_name(vid: str) -> str:
