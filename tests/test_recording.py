@@ -424,6 +424,52 @@ def test_rrd_verifies_and_holds_the_positions(recorded):
         assert last[1] == pytest.approx(summary["final"][role]["y"], abs=1e-4)
 
 
+def test_a_converter_started_ahead_waits_for_its_mark_then_writes_the_runs_rrd(recorded, tmp_path):
+    """run_scenario.sh starts ``bag_tools to-rrd --after MARK`` beside the run: it loads (Rerun's SDK), says so, and
+    writes nothing until MARK exists; then its .rrd holds the same positions as the run's (every step)."""
+    mark, out = tmp_path / ".bag_closed", tmp_path / "ahead.rrd"
+    tools = Path(sys.executable).parent / "bag_tools"
+    p = subprocess.Popen([tools, "to-rrd", str(recorded), "-o", str(out), "--after", str(mark)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline() == f"bag_tools to-rrd: loaded; converting once {mark} exists\n", p.stderr.read()
+        time.sleep(0.5)
+        assert p.poll() is None and not out.exists()
+        mark.touch()
+        assert p.wait(timeout=120) == 0, p.stderr.read()
+    finally:
+        p.kill()
+    assert _rrd_positions(out) == _rrd_positions(recorded / "run.rrd")
+
+
+def _running(pid: int) -> bool:
+    """A process that exists and is not a zombie (an orphan's may wait for a reaper)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_a_converter_waiting_for_its_mark_ends_with_its_launcher(tmp_path):
+    """A converter started ahead by a launcher that is then killed (SIGKILL: no clean-up of its own) ends too."""
+    tools = Path(sys.executable).parent / "bag_tools"
+    mark = tmp_path / ".bag_closed"
+    launcher = subprocess.Popen(["bash", "-c", f'export LCS_LAUNCHER_PID=$$; "{tools}" to-rrd "{tmp_path}" --after '
+                                 f'"{mark}" & echo $!; wait'], stdout=subprocess.PIPE, text=True)
+    try:
+        converter = int(launcher.stdout.readline())
+        assert launcher.stdout.readline().startswith("bag_tools to-rrd: loaded")
+        launcher.kill()
+        launcher.wait(timeout=10)
+        deadline = time.monotonic() + 30
+        while _running(converter) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _running(converter)
+    finally:
+        launcher.kill()
+    assert not mark.exists() and not (tmp_path / "run.rrd").exists()
+
+
 def test_live_rerun_bridge_logs_the_run(tmp_path):
     out = tmp_path / "live"
     r = run_script(["--seed", "1", "--no-record", "--rerun", "save", "--out", str(out)], ros_env())

@@ -216,7 +216,7 @@ stop_all() {  # SIGCONT first: a stopped process handles SIGTERM only once it ru
     [ $alive = 0 ] && break; sleep 0.1
   done
   for pid in "${PIDS[@]}"; do kill -KILL "$pid" 2>/dev/null; done
-  wait 2>/dev/null
+  [ ${#PIDS[@]} = 0 ] || wait "${PIDS[@]}" 2>/dev/null  # these only: the converter waits for its go
 }
 trap 'stop_all; exit 130' INT TERM HUP
 
@@ -270,7 +270,7 @@ for role in ${HUMAN//,/ }; do  # a person drives a vehicle of this host from the
     echo "run_scenario.sh: --input keyboard needs a terminal (or use --input joystick)" >&2; exit 64
   fi
 done
-rm -f "$OUT/logs/.domain_checked" "$OUT/logs/.moving" "$OUT/logs/clock_fault.json" "$OUT/logs/.clock_seen"  # a reused --out: no stale marks
+rm -f "$OUT/logs/.domain_checked" "$OUT/logs/.moving" "$OUT/logs/clock_fault.json" "$OUT/logs/.clock_seen" "$OUT/logs/.bag_closed"  # a reused --out: no stale marks
 # every SDP policy of this host ready before any node starts: a default solved on first use (with its progress
 # here), not by a driver while the clock waits for it
 PREPARE=()
@@ -307,9 +307,15 @@ RUN_TOPICS=/clock,/run/status,/run/initial_conditions,/lkv/odom,/lcv/odom,/lkv/a
 [ -n "$SCENE" ] && RUN_TOPICS="$RUN_TOPICS,/traffic/vehicles,/traffic/status"
 SCENE_ARGS=()
 [ -n "$SCENE" ] && SCENE_ARGS=(-p "scene:='$SCENE'" -p "background:=$BACKGROUND")
+RRD_PID=0  # the bag's converter to run.rrd, started now: it loads Rerun (2-3 s) at the lowest priority beside the
+# run and converts once the bag is closed (told by the file .bag_closed), instead of loading after the run
 if want core && [ $RECORD = 1 ]; then
   start mcap_recorder mcap_recorder -p "out:=$OUT" -p "required_topics:=$RUN_TOPICS" \
     -p "run_args:='${ARGS//\'/}'"
+  if [ $RRD = 1 ]; then
+    nice -n 19 "$(exe bag_tools)" to-rrd "$OUT" -o "$OUT/run.rrd" --after "$OUT/logs/.bag_closed" >"$OUT/logs/to-rrd.log" 2>&1 &
+    RRD_PID=$!
+  fi
 fi
 if want core && [ -n "$RERUN" ]; then
   start rerun_bridge rerun_bridge -p "sink:=$RERUN" -p "out:=$OUT/live.rrd"
@@ -498,9 +504,13 @@ if [ -n "$rec_rc" ]; then
     echo "run_scenario.sh: the recorder did not close the bag ($rec_rc); reindexing $OUT" >&2
     $(exe bag_tools) reindex "$OUT" >&2
   fi
-  if [ $RRD = 1 ] && ls "$OUT"/*.mcap >/dev/null 2>&1; then $(exe bag_tools) to-rrd "$OUT" -o "$OUT/run.rrd" >"$OUT/logs/to-rrd.log" 2>&1 ||
-    echo "run_scenario.sh: could not write $OUT/run.rrd (see $OUT/logs/to-rrd.log)" >&2; fi
+  if [ "$RRD_PID" != 0 ] && ls "$OUT"/*.mcap >/dev/null 2>&1; then
+    touch "$OUT/logs/.bag_closed"
+    wait "$RRD_PID" || echo "run_scenario.sh: could not write $OUT/run.rrd (see $OUT/logs/to-rrd.log)" >&2
+    RRD_PID=0
+  fi
 fi
+if [ "$RRD_PID" != 0 ]; then kill "$RRD_PID" 2>/dev/null; wait "$RRD_PID" 2>/dev/null; fi  # no bag to convert
 if [ ${#OBSERVER_FAULTS[@]} -gt 0 ] && [ -f "$OUT/summary.json" ]; then  # the run's result stands; its record does not
   python3 - "$OUT/summary.json" "${OBSERVER_FAULTS[@]}" <<'PY'
 import json, sys

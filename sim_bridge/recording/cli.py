@@ -2,7 +2,8 @@
 
   bag_tools info BAG               topics, types, message counts, duration, metadata records
   bag_tools reindex BAG            complete a bag whose recorder was killed (like `ros2 bag reindex`)
-  bag_tools to-rrd BAG [-o FILE]   the run as a Rerun recording (default BAG/run.rrd, FILE.rrd for a bare .mcap)
+  bag_tools to-rrd BAG [-o FILE]   the run as a Rerun recording (default BAG/run.rrd, FILE.rrd for a bare .mcap);
+                                   --after MARK: load first, convert once MARK exists (a launcher's pre-start)
 
 A file that is not a bag of this kind (empty, corrupt, another program's MCAP) is a one-line error (exit
 2) and nothing is written or changed; a file that ends early (a killed recorder) is read up to its last
@@ -12,13 +13,17 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
+import signal
 import sys
+import time
 from collections import Counter
 from pathlib import Path
 
 from policy_tools.checks import check_out_file
 from policy_tools.data.bag import BagContents, read_bag
 from policy_tools.data.tracks import DataError
+from policy_tools.lifetime import die_with_parent
 
 
 def _info(a: argparse.Namespace) -> int:
@@ -51,13 +56,27 @@ def _reindex(a: argparse.Namespace) -> int:
 
 
 def _to_rrd(a: argparse.Namespace) -> int:
-    from .rerun_view import bag_to_rrd
+    from .rerun_view import bag_to_rrd, load_converter
 
     bag = Path(a.bag)
     out = str(check_out_file(a.out or (bag / "run.rrd" if bag.is_dir() else bag.with_suffix(".rrd")), "--out"))
-    n = bag_to_rrd(a.bag, out)
+    loaded = load_converter()
+    if a.after:
+        _wait_for(Path(a.after))
+    n = bag_to_rrd(a.bag, out, loaded=loaded)
     print(f"wrote {out} from {n} messages; open it with `rerun {out}` (or `rerun --serve-web {out}` for the web viewer)")
     return 0
+
+
+def _wait_for(path: Path) -> None:
+    """Wait until ``path`` exists; a converter started by run_scenario.sh ends with it (``LCS_LAUNCHER_PID``)."""
+    launcher = os.environ.get("LCS_LAUNCHER_PID", "")
+    if launcher.isdigit():
+        die_with_parent(signal.SIGTERM, int(launcher))
+    signal.signal(signal.SIGINT, signal.SIG_DFL)  # Ctrl-C on the run before its end: nothing to convert, no traceback
+    print(f"bag_tools to-rrd: loaded; converting once {path} exists", flush=True)
+    while not path.exists():
+        time.sleep(0.02)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -70,6 +89,8 @@ def parser() -> argparse.ArgumentParser:
         s.add_argument("bag", help="bag folder (metadata.yaml + .mcap) or .mcap file")
         if name == "to-rrd":
             s.add_argument("-o", "--out", help="output .rrd (default BAG/run.rrd, or FILE.rrd beside a bare .mcap)")
+            s.add_argument("--after", metavar="FILE", help="load the converter (2-3 s), then wait until FILE exists "
+                           "before reading the bag: run_scenario.sh starts it beside the run")
         s.set_defaults(fn=fn)
     return p
 

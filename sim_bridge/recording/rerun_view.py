@@ -209,19 +209,34 @@ class RunView:
                 self.poses[r] = {k: p for k, p in self.poses[r].items() if k >= t}
 
 
-def bag_to_rrd(bag: str, out: str, recording_id: str | None = None) -> int:
-    """Write the ``.rrd`` of a recorded run (same layout as the live view); returns the messages used."""
+def load_converter() -> Any:
+    """Import what :func:`bag_to_rrd` needs and make its blueprint (2-3 s on this machine: Rerun's SDK, and pandas,
+    which pyarrow loads for the view's bounds), so that this can be done before the bag is there; returns the
+    blueprint."""
+    import rerun  # noqa: F401
+
+    from policy_tools.data.bag import typestore
+
+    typestore()
+    return blueprint()
+
+
+def bag_to_rrd(bag: str, out: str, recording_id: str | None = None, loaded: Any = None) -> int:
+    """Write the ``.rrd`` of a recorded run (same layout as the live view); returns the messages used.
+    ``loaded``: what :func:`load_converter` returned (else it is called now)."""
     from pathlib import Path
 
     import rerun as rr
 
     from policy_tools.data.bag import decode, read_bag
 
+    view_blueprint = loaded if loaded is not None else load_converter()
+
     msgs = [m for m in read_bag(bag) if wanted(m.topic)]  # read (and check) the bag before the recording is created
     # a scene's traffic list first: the recorder may have got the latched list after the first traffic odometry
     msgs.sort(key=lambda m: m.topic != TRAFFIC_LIST)  # stable: the rest stays in log-time order
     rec = rr.RecordingStream("lane_change_sim", recording_id=recording_id or Path(bag).resolve().name)
-    rec.save(out, default_blueprint=blueprint())
+    rec.save(out, default_blueprint=view_blueprint)
     view = RunView(rec)
     n = 0
     for m in msgs:
