@@ -56,6 +56,31 @@ OWNERS = {"lkv/odom": "/lkv/vehicle_dynamics", "lcv/odom": "/lcv/vehicle_dynamic
           "lcv/cmd": "the LCV's driver", "run/status": "/scenario_supervisor", "traffic/status": "/traffic_player"}
 
 
+def to_blame(k: int, seen: dict[str, int], accel_seen: dict[str, int], waiting_for_cmd: dict[str, int],
+             quiet_s: dict[str, float]) -> list[str]:
+    """The topics (``lkv/odom``, ``lcv/cmd``, ``run/status`` ...) whose publishers stopped answering step ``k``,
+    from the latest step heard on each (``seen``; ``accel_seen`` by role), the step each vehicle said it still
+    waits for its driver's command of (``waiting_for_cmd``) and how long each vehicle has been silent
+    (``quiet_s``, wall s: a live one answers each repeat of the step).  Every answer of a step needs both
+    vehicles' states, so a vehicle that did not move holds up the others and is named alone, unless it waits
+    for its driver's command of step k - 1 (the driver stopped while publishing it: it reached this clock, not
+    the vehicle), and then that driver is; the supervisor is named only when the vehicles' states and
+    accelerations it judges are all out."""
+    missing = [t for t, s in seen.items() if s < k]
+    waited_on = [f"{t.split('/')[0]}/cmd" for t in missing
+                 if t.endswith("/odom") and waiting_for_cmd.get(t.split("/")[0]) == k - 1]
+    stalled = [t for t in missing if t.endswith("/odom") and f"{t.split('/')[0]}/cmd" not in waited_on]
+    missing = list(dict.fromkeys(waited_on + stalled or missing))
+    if "run/status" in missing:  # the supervisor judges a step once both vehicles' accelerations are in too
+        missing = [f"{r}/accel" for r in ROLES if accel_seen[r] < k] or missing
+    if missing == ["run/status"]:
+        # a vehicle stopped while it published reaches some readers, not others: this clock can have its state
+        # and acceleration while the supervisor lacks one.  A vehicle silent through this clock's repeats of the
+        # step (every 0.5 s) is the one that stopped.
+        missing = [f"{r}/odom" for r in ROLES if quiet_s[r] > 1.5] or missing
+    return missing
+
+
 class SimClock(Node):
     def __init__(self) -> None:
         super().__init__("sim_clock")
@@ -276,20 +301,8 @@ class SimClock(Node):
             if self.exit_code is not None:
                 return
         if waited > limit:
-            missing = [t for t, s in self.seen.items() if s < self.k]
-            # every answer of a step needs both vehicles' states: a vehicle that did not move holds up the
-            # others, so it alone is named, unless it said it still waits for its driver's last command
-            missing = [f"{t.split('/')[0]}/cmd" if t.endswith("/odom") and
-                       self.waiting_for_cmd.get(t.split("/")[0]) == self.k - 1 else t for t in missing]
-            missing = list(dict.fromkeys([t for t in missing if t.endswith("/odom")] or missing))
-            if "run/status" in missing:  # the supervisor judges a step once both vehicles' accelerations are in too
-                missing = [f"{r}/accel" for r in ROLES if self.accel_seen[r] < self.k] or missing
-            if missing == ["run/status"]:
-                # a vehicle stopped while it published reaches some readers, not others: this clock can have its
-                # state and acceleration while the supervisor lacks one.  A vehicle silent through this clock's
-                # repeats of the step (a live one answers each, every 0.5 s) is the one that stopped.
-                missing = [f"{r}/odom" for r in ROLES
-                           if now - max(self.heard[f"{r}/odom"], self.heard[f"{r}/accel"]) > 1.5] or missing
+            quiet = {r: now - max(self.heard[f"{r}/odom"], self.heard[f"{r}/accel"]) for r in ROLES}
+            missing = to_blame(self.k, self.seen, self.accel_seen, self.waiting_for_cmd, quiet)
             nodes = [self._owner(t) for t in missing] + [f"/{o}" for o in sorted(self.awaited)]
             names = ", ".join([f"{n} ({'/' + t})" for n, t in zip(nodes, missing)]
                               + [f"/{o} (/observers/ready)" for o in sorted(self.awaited)])
