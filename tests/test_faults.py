@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 from conftest import REPO
-from ros_helpers import SCRIPT, Spinning, node_pid, ros_env, rosbags_read, run_processes
+from ros_helpers import SCRIPT, Spinning, node_pid, node_processes, ros_env, rosbags_read, run_processes
 
 INJECT = Path(__file__).parent / "fault_injection"
 ARTIFACTS = REPO / "test-artifacts"
@@ -260,6 +260,29 @@ def test_the_clock_blames_the_participant_that_stopped(case, at_23, accels, wait
 
     seen = {t: at_23.get(t, 22) for t in ANSWERS}
     assert to_blame(23, seen, dict(zip(("lkv", "lcv"), accels)), waiting, dict(zip(("lkv", "lcv"), quiet))) == blamed
+
+
+@pytest.mark.parametrize("node", ["scenario_supervisor", "mcap_recorder"])
+def test_a_node_hung_in_its_dds_teardown_holding_the_gil_ends_and_the_run_stands(tmp_path, node):
+    """Fast DDS 2.14 can spin in a DDS participant's deletion holding the GIL, for minutes (eProsima/Fast-DDS#6513;
+    seen here: a supervisor at 100 % CPU in rcl_node_fini for 12 min after it had written its summary), where run()'s
+    timer thread cannot act.  Injected (the node's destruction holds the GIL for 10 min): the node still ends,
+    by faulthandler's thread (its threads' tracebacks in its log), the run's result is its summary's, the bag
+    opens, and nothing is left."""
+    env = ros_env()
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(INJECT), env.get("PYTHONPATH", "")]))
+    env["LCS_HANG_AT_END"] = node
+    out = tmp_path / "run"
+    r = subprocess.run(["bash", str(SCRIPT), "--lkv", "idm", "--lcv", "gt", "--seed", "3", "--duration", "2", "--no-rrd",
+                        "--out", str(out)], env=env, capture_output=True, text=True, timeout=120)
+    summary = json.loads((out / "summary.json").read_text())
+    assert (summary["end_reason"], r.returncode) == ("timeout", 11), r.stderr
+    assert "Timeout (0:00:04)!" in (out / "logs" / f"{node}.log").read_text()
+    if node == "scenario_supervisor":
+        assert "/scenario_supervisor did not end cleanly after it judged the run (exit 1: crashed)" in r.stderr
+    messages, last_odom_s = rosbags_read(out)
+    assert messages > 0 and last_odom_s == pytest.approx(summary["duration"])
+    assert not node_processes()
 
 
 def test_another_run_joining_mid_run_ends_it_instead_of_mixing(tmp_path):

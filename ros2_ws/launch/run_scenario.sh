@@ -413,8 +413,20 @@ while [ -z "$status" ]; do
       continue
     fi
     if [ "$name" = scenario_supervisor ]; then
+      judged=""  # the exit status its summary stands for, when it is not the one it exited with
+      [ -f "$OUT/summary.json" ] && [[ " 0 10 11 12 20 " != *" $rc "* ]] && judged=$(python3 -c "import json, sys
+codes = {'completed': 0, 'collision': 10, 'timeout': 11, 'off_road': 12, 'fault': 20}
+try:
+    print(codes[json.load(open(sys.argv[1]))['end_reason']])
+except (OSError, ValueError, KeyError):
+    pass" "$OUT/summary.json")
       if [ -f "$OUT/summary.json" ] && [[ " 0 10 11 12 20 " == *" $rc "* ]]; then
         status=$rc
+      elif [ -n "$judged" ]; then  # it judged the run (its summary is complete), then did not end cleanly: a DDS
+        # teardown that hung holding the GIL ends with 1 (run() in common.py); the judgement stands
+        echo "run_scenario.sh: /scenario_supervisor did not end cleanly after it judged the run ($(exit_text $rc));" \
+          "the run's result is its summary's" >&2
+        status=$judged
       else  # killed, or stopped before it judged the run: a fault of that node, never a success
         fault_summary /scenario_supervisor "/scenario_supervisor stopped before the run ended ($(exit_text $rc)) $(last_error scenario_supervisor)"
         status=20

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import faulthandler
 import json
 import math
 import os
@@ -410,11 +411,18 @@ def _await_domain_check(stop: list[int]) -> None:
         time.sleep(0.02)
 
 
-#: once its node has stopped spinning, a process exits within this many seconds even if the middleware's teardown
-#: (the executor's, the node's destruction, the DDS participant and its threads) does not return: a driver started
-#: by hand once stayed after its run had ended, silent, in a make test (2026-12-22), and a run whose summary was
-#: written never ended, its launcher waiting for the supervisor's exit (2026-12-24, two test workers' load)
-TEARDOWN_S = 10.0
+#: once its node has stopped spinning, a process exits within this many seconds, with its node's code, even if the
+#: middleware's teardown (the executor's, the node's destruction, the DDS participant and its threads) does not
+#: return: a driver started by hand once stayed after its run had ended, silent, in a make test (2026-12-22), and a
+#: run whose summary was written never ended, its launcher waiting for the supervisor's exit (2026-12-24, two test
+#: workers' load).  Within the launcher's 5 s for the observers to end by themselves.
+TEARDOWN_S = 3.0
+#: ... and at the latest this much later with exit status 1 and every thread's traceback on stderr (faulthandler's
+#: own thread, which needs no GIL): Fast DDS 2.14 can spin in the DDS participant's deletion holding the GIL, for
+#: minutes (``DomainParticipant::set_listener`` waiting for a discovery callback that waits for the lock it spins
+#: on; eProsima/Fast-DDS#6513), out of reach of the timer above (found 2026-12-24: a supervisor at 100 % CPU in
+#: ``rcl_node_fini`` for 12 min after its summary was written)
+HUNG_S = 1.0
 
 
 def exit_within(seconds: float, code: int | Callable[[], int]) -> None:
@@ -450,7 +458,8 @@ def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_maki
     It is a process's main, not a call to embed: it does not return.  Once the node stops spinning the process
     ends within ``TEARDOWN_S`` whatever the middleware does; with the node's code, or 1 for a node that did not get
     through its destruction and had an output to close (``stop_while_making=False``: the launcher then completes
-    the bag).  After the node's destruction and rclpy's shutdown (which deletes the DDS participant: its
+    the bag); one stuck holding the GIL ends ``HUNG_S`` later with 1 and its threads' tracebacks (the launcher
+    then takes a judged run's result from its summary).  After the node's destruction and rclpy's shutdown (which deletes the DDS participant: its
     shared-memory segments are gone then) the process ends with :func:`end_process`, not through the interpreter's
     teardown: that took 0.45-0.75 s a node on an idle machine (seconds under load), and what runs in it (C++
     static destructors, after the interpreter stopped its threads) is out of any timer's reach.
@@ -518,6 +527,7 @@ def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_maki
     finally:
         destroyed = node is None
         exit_within(TEARDOWN_S, lambda: 1 if crashed or not (destroyed or stop_while_making) else code)
+        faulthandler.dump_traceback_later(TEARDOWN_S + HUNG_S, exit=True)
         if ex is not None:  # the executor lets go of the node before it is destroyed (Jazzy's order)
             try:
                 ex.remove_node(node)
