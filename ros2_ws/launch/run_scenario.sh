@@ -307,16 +307,19 @@ RUN_TOPICS=/clock,/run/status,/run/initial_conditions,/lkv/odom,/lcv/odom,/lkv/a
 [ -n "$SCENE" ] && RUN_TOPICS="$RUN_TOPICS,/traffic/vehicles,/traffic/status"
 SCENE_ARGS=()
 [ -n "$SCENE" ] && SCENE_ARGS=(-p "scene:='$SCENE'" -p "background:=$BACKGROUND")
-RRD_PID=0  # the bag's converter to run.rrd, started now: it loads Rerun (2-3 s) at the lowest priority beside the
-# run and converts once the bag is closed (told by the file .bag_closed), instead of loading after the run
 if want core && [ $RECORD = 1 ]; then
   start mcap_recorder mcap_recorder -p "out:=$OUT" -p "required_topics:=$RUN_TOPICS" \
     -p "run_args:='${ARGS//\'/}'"
-  if [ $RRD = 1 ]; then
-    nice -n 19 "$(exe bag_tools)" to-rrd "$OUT" -o "$OUT/run.rrd" --after "$OUT/logs/.bag_closed" >"$OUT/logs/to-rrd.log" 2>&1 &
-    RRD_PID=$!
-  fi
 fi
+# the bag's converter to run.rrd starts once the nodes are up (a vehicle has the first /clock: the start's imports
+# are over), loads Rerun (2-3 s) while the run goes on, and converts once the bag is closed (told by the file
+# .bag_closed), instead of loading after the run.  (At the lowest priority from the launch instead, it took
+# minutes to convert under the test suite's load.)
+RRD_PID=0
+start_converter() {  # start_converter [--after FILE]
+  "$(exe bag_tools)" to-rrd "$OUT" -o "$OUT/run.rrd" "$@" >"$OUT/logs/to-rrd.log" 2>&1 &
+  RRD_PID=$!
+}
 if want core && [ -n "$RERUN" ]; then
   start rerun_bridge rerun_bridge -p "sink:=$RERUN" -p "out:=$OUT/live.rrd"
 fi
@@ -380,6 +383,9 @@ fi
 status=""; waiting_since=$SECONDS; said=0
 while [ -z "$status" ]; do
   sleep 0.2
+  if want core && [ $RECORD = 1 ] && [ $RRD = 1 ] && [ "$RRD_PID" = 0 ] && [ -e "$OUT/logs/.clock_seen" ]; then
+    start_converter --after "$OUT/logs/.bag_closed"
+  fi
   if ! want core && [ ! -e "$OUT/logs/.clock_seen" ] && [ $(( SECONDS - waiting_since )) -ge $(( said + 15 )) ]; then
     said=$(( SECONDS - waiting_since ))  # a host without the core: say every 15 s that it still waits, and for what
     echo "run_scenario.sh: still waiting for the core host's clock (sim_clock) on ROS_DOMAIN_ID=$ROS_DOMAIN_ID:" \
@@ -516,8 +522,8 @@ if [ -n "$rec_rc" ]; then
     echo "run_scenario.sh: the recorder did not close the bag ($rec_rc); reindexing $OUT" >&2
     $(exe bag_tools) reindex "$OUT" >&2
   fi
-  if [ "$RRD_PID" != 0 ] && ls "$OUT"/*.mcap >/dev/null 2>&1; then
-    touch "$OUT/logs/.bag_closed"
+  if [ $RRD = 1 ] && ls "$OUT"/*.mcap >/dev/null 2>&1; then
+    if [ "$RRD_PID" != 0 ]; then touch "$OUT/logs/.bag_closed"; else start_converter; fi
     wait "$RRD_PID" || echo "run_scenario.sh: could not write $OUT/run.rrd (see $OUT/logs/to-rrd.log)" >&2
     RRD_PID=0
   fi
