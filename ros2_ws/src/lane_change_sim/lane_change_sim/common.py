@@ -459,10 +459,11 @@ def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_maki
     ends within ``TEARDOWN_S`` whatever the middleware does; with the node's code, or 1 for a node that did not get
     through its destruction and had an output to close (``stop_while_making=False``: the launcher then completes
     the bag); one stuck holding the GIL ends ``HUNG_S`` later with 1 and its threads' tracebacks (the launcher
-    then takes a judged run's result from its summary).  After the node's destruction and rclpy's shutdown (which deletes the DDS participant: its
-    shared-memory segments are gone then) the process ends with :func:`end_process`, not through the interpreter's
-    teardown: that took 0.45-0.75 s a node on an idle machine (seconds under load), and what runs in it (C++
-    static destructors, after the interpreter stopped its threads) is out of any timer's reach.
+    then takes a judged run's result from its summary).  After the node's destruction and rclpy's shutdown (which
+    deletes the DDS participant: its shared-memory segments are gone then) the process ends with
+    :func:`end_process`, not through the interpreter's teardown: that took 0.45-0.75 s a node on an idle machine
+    (seconds under load), and what runs in it (C++ static destructors, after the interpreter stopped its threads)
+    is out of any timer's reach.
 
     ``before_joining`` is the part of the making that needs neither the node nor its parameters (imports, compiled
     kernels loaded from numba's cache, message schemas): it runs first, while the clock checks the domain, so that
