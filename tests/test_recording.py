@@ -456,8 +456,8 @@ def test_a_converter_waiting_for_its_mark_ends_with_its_launcher(tmp_path):
     mark = tmp_path / ".bag_closed"
     launcher = subprocess.Popen(["bash", "-c", f'export LCS_LAUNCHER_PID=$$; "{tools}" to-rrd "{tmp_path}" --after '
                                  f'"{mark}" & echo $!; wait'], stdout=subprocess.PIPE, text=True)
+    converter = int(launcher.stdout.readline())
     try:
-        converter = int(launcher.stdout.readline())
         assert launcher.stdout.readline().startswith("bag_tools to-rrd: loaded")
         launcher.kill()
         launcher.wait(timeout=10)
@@ -467,6 +467,8 @@ def test_a_converter_waiting_for_its_mark_ends_with_its_launcher(tmp_path):
         assert not _running(converter)
     finally:
         launcher.kill()
+        if _running(converter):  # a failed test leaves no orphan behind
+            os.kill(converter, signal.SIGKILL)
     assert not mark.exists() and not (tmp_path / "run.rrd").exists()
 
 
