@@ -425,13 +425,17 @@ TEARDOWN_S = 3.0
 HUNG_S = 1.0
 
 
+def _flush_stdio() -> None:
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):  # a closed or broken pipe: nothing left to say
+            stream.flush()
+
+
 def exit_within(seconds: float, code: int | Callable[[], int]) -> None:
     """End the process with ``code`` (or what ``code()`` gives then) after ``seconds`` unless it has exited by then
     (a daemon timer)."""
     def end() -> None:
-        for stream in (sys.stdout, sys.stderr):
-            with contextlib.suppress(OSError, ValueError):
-                stream.flush()
+        _flush_stdio()
         os._exit(code() if callable(code) else code)
 
     timer = threading.Timer(seconds, end)
@@ -443,9 +447,7 @@ def end_process(code: int) -> NoReturn:
     """Run the exit handlers (``atexit``: Rerun's flush, logging's, teleop_keyboard's terminal), flush stdout and
     stderr, and end the process with ``code`` at once, without the interpreter's teardown."""
     atexit._run_exitfuncs()
-    for stream in (sys.stdout, sys.stderr):
-        with contextlib.suppress(OSError, ValueError):  # a closed or broken pipe: nothing left to say
-            stream.flush()
+    _flush_stdio()
     os._exit(code)
 
 
