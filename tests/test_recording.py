@@ -541,7 +541,9 @@ def test_the_recorder_reads_each_topic_once_and_ends_with_the_run(tmp_path):
     """Each reader more is a delivery more per step (for its publisher and for the recorder): the recorder reads
     /clock and /run/status once, as the launcher starts it (use_sim_time on), and takes the run's end, the stopped
     clock and its time for messages without a stamp off those readers, even for topics ``include`` does not
-    record.  Before, it read /clock three times (its own, the clock watchdog's, use_sim_time's)."""
+    record.  Before, it read /clock three times (its own, the clock watchdog's, use_sim_time's).  It takes its
+    messages in batches, in the order they arrived: a message without a stamp published right after a /clock
+    has that clock's time, not that of the batch's last /clock (taken topic by topic, 39 of 40 would not)."""
     from builtin_interfaces.msg import Time
     from diagnostic_msgs.msg import DiagnosticArray
     from rosgraph_msgs.msg import Clock
@@ -571,6 +573,9 @@ def test_the_recorder_reads_each_topic_once_and_ends_with_the_run(tmp_path):
             ex.spin_once(timeout_sec=0.1)
         time.sleep(1.0)  # any reader the recorder makes late is known by now
         assert (readers("/clock"), readers("/run/status"), readers("/test/chatter")) == (1, 1, 1)
+        for i in range(40):  # back to back: the recorder takes them in one or two batches
+            clock.publish(Clock(clock=Time(sec=8 + i)))
+            chatter.publish(String(data=f"c{i}"))
         chatter.publish(String(data="last"))
         ex.spin_once(timeout_sec=0.2)
         status.publish(status_msg("scenario_supervisor", "completed", "done", 151, 50_000_000))
@@ -581,7 +586,10 @@ def test_the_recorder_reads_each_topic_once_and_ends_with_the_run(tmp_path):
     assert {m.topic for m in msgs} == {"/clock", "/test/chatter"}  # /run/status was read, not recorded
     last = [m for m in msgs if m.topic == "/test/chatter"][-1]
     assert decode(BagMessage(last.topic, last.msgtype, 0, last.data)).data == "last"
-    assert last.log_time == 7_500_000_000  # String has no stamp: the latest /clock's time (0 without one)
+    assert last.log_time == 47_000_000_000  # String has no stamp: the latest /clock's time (0 without one)
+    interleaved = {decode(BagMessage(m.topic, m.msgtype, 0, m.data)).data: m.log_time for m in msgs
+                   if m.topic == "/test/chatter"}
+    assert [interleaved[f"c{i}"] for i in range(40)] == [(8 + i) * 10**9 for i in range(40)]
 
 
 def test_the_rerun_bridge_reads_each_topic_once_and_ends_with_the_run(tmp_path):

@@ -7,7 +7,11 @@ header stamp (or ``/clock``'s time) where it has one, else the time of the lates
 One reader per topic: the run's end and a stopped clock are read off the recorded /run/status,
 /sim_clock/status and /clock (subscribed even where ``include`` leaves them out), and the node keeps
 no clock of its own (``use_sim_time`` is off whatever the launcher says): each reader more is a delivery
-more per step for the publisher and for this process.
+more per step for the publisher and for this process.  Its readers are polled, not served one message at a
+time: every ``poll_period_s`` (wall) it takes what has arrived on every topic and records it in the order it
+arrived (the receipt times), so a message without a stamp gets the time of the ``/clock`` received before it,
+as it would one by one, and the recorder wakes a hundred times a second instead of at each of the run's
+messages (some 2,500 a second in lockstep), each of them a core taken from the run on this 2-core machine.
 The run's initial conditions, every driver's ``driver_info`` (policy file and its sha256, the TPM's
 sha256, parameters) and the scenario's arguments go in as MCAP metadata records when they arrive.
 
@@ -39,7 +43,7 @@ from rclpy.type_support import check_for_type_support
 from sim_bridge.recording.bag_writer import BagWriter, DiskFullError, header_stamp_ns, msgdef, qos_profile
 from sim_bridge.recording.cdr import leading_time_ns
 
-from .common import RUN_END_TOPICS, StartupError, declare, report_ready, run, stop_on_run_end
+from .common import RUN_END_TOPICS, PolledReader, StartupError, declare, report_ready, run, stop_on_run_end
 
 #: the exit status of a recorder whose disk is full (ENOSPC is 28)
 DISK_FULL = 28
@@ -79,6 +83,7 @@ class McapRecorder(Node):
         chunk = declare(self, "chunk_size", 262144, "MCAP chunk size, bytes", 1024, 64 * 1024 * 1024)
         compression = declare(self, "compression", "zstd", "chunk compression", choices=("zstd", "lz4", "none"))
         period = declare(self, "discovery_period_s", 0.1, "how often to look for new topics, wall s", 0.01, 10.0)
+        poll = declare(self, "poll_period_s", 0.01, "how often to take the messages that arrived, wall s", 0.001, 1.0)
         required = declare(self, "required_topics", "", "comma-separated topics a message of which must "
                            "have arrived before it reports ready on /observers/ready")
         run_args = declare(self, "run_args", "", "the scenario's arguments, stored as metadata 'scenario'")
@@ -97,7 +102,8 @@ class McapRecorder(Node):
         if run_args:
             self.bag.add_metadata("scenario", {"args": run_args})
         self.required = {t.strip() for t in required.split(",") if t.strip()}
-        self.subs: dict[str, object] = {}
+        self.subs: dict[str, PolledReader | None] = {}
+        self.handlers: dict[PolledReader, tuple[str, str, bool, bool]] = {}  # topic, type, recorded, watched
         self.seen: set[str] = set()
         report_ready(self, lambda: self.required <= self.seen)
         self.exit_code = None
@@ -107,6 +113,7 @@ class McapRecorder(Node):
         self.sim_ns = 0  # the latest /clock's time (0 before the first, as a use_sim_time clock reads)
         steady = RclClock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(period, self._discover, clock=steady)
+        self.create_timer(poll, self._take, clock=steady)
         self.create_timer(2.0, self._wall_flush, clock=steady)
         self.run_end = stop_on_run_end(self, fed=RUN_END_TOPICS)  # fed by _on
         self._discover()
@@ -141,8 +148,8 @@ class McapRecorder(Node):
                 self.get_logger().warning(f"not recording {topic}: {exc}")
                 self.subs[topic] = None
                 continue
-            self.subs[topic] = self.create_subscription(
-                cls, topic, lambda data, t=topic, m=msgtype, r=record, w=watch: self._on(t, m, data, r, w), qos, raw=True)
+            reader = self.subs[topic] = PolledReader(self, cls, topic, qos)
+            self.handlers[reader] = (topic, msgtype, record, watch)
             if record:
                 self.get_logger().info(f"recording {topic} ({msgtype})")
 
@@ -151,7 +158,16 @@ class McapRecorder(Node):
             self.get_logger().error(f"disk full: {exc.strerror}; recording stops")
             self.exit_code = DISK_FULL
 
-    def _on(self, topic: str, msgtype: str, data: bytes, record: bool, watch: bool) -> None:
+    def _take(self) -> None:
+        """Record what has arrived on every topic, in the order it arrived."""
+        batch: list[tuple[int, int, PolledReader, bytes]] = []
+        for order, reader in enumerate(self.handlers):
+            reader.take_all(batch, order)
+        batch.sort(key=lambda m: m[:2])  # by receipt; a topic's own messages stay in their order
+        for _, _, reader, data in batch:
+            self._on(data, *self.handlers[reader])
+
+    def _on(self, data: bytes, topic: str, msgtype: str, record: bool, watch: bool) -> None:
         if topic == "/clock" and watch:
             t = leading_time_ns(data)
             self.sim_ns = self.sim_ns if t is None else t
@@ -196,7 +212,12 @@ class McapRecorder(Node):
                 self._disk_full(exc)
 
     def destroy_node(self) -> None:
-        self.bag.close()
+        try:
+            self._take()  # what arrived since the last poll
+        finally:
+            for reader in self.handlers:
+                reader.destroy()
+            self.bag.close()
         if self.bag.failed is not None:  # the disk filled up, mid-run or as the bag's summary was written
             self._disk_full(self.bag.failed)
         self.get_logger().info(f"closed {self.bag.folder}: {self.received} messages")
