@@ -1,7 +1,8 @@
 """Serve an .rrd with Rerun's web viewer on 127.0.0.1 and screenshot it in headless Chromium, driven over
 the DevTools protocol.  The viewer renders in software: it shows the data after about 10 s on an idle
-machine, 30 s or more under load, so the page is captured every 2 s until it shows both vehicles' colours
-and two captures in a row are the same (rendered and settled), within ``settle_s``."""
+machine, 30 s or more under load, so the page is captured every 2 s until two captures in a row show what the
+caller needs (``ready``: both vehicles' colours unless said), within ``settle_s``.  Under load the software
+renderer rarely gives two identical captures: waiting for that ran the scene's check into its 90 s cap."""
 from __future__ import annotations
 
 import base64
@@ -15,6 +16,7 @@ import time
 import urllib.parse
 import urllib.request
 from pathlib import Path
+from typing import Callable
 
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                   "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic",
@@ -52,7 +54,7 @@ def shows_both_vehicles(png: bytes, min_pixels: int = 500) -> bool:
 
 
 def screenshot(rrd: Path, chromium: str, web_port: int, grpc_port: int, devtools_port: int, work: Path,
-               settle_s: float = 90.0) -> Path:
+               settle_s: float = 90.0, ready: Callable[[bytes], bool] | None = None) -> Path:
     import websocket  # websocket-client
 
     rerun = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
@@ -83,13 +85,15 @@ def screenshot(rrd: Path, chromium: str, web_port: int, grpc_port: int, devtools
         source = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe="")
         call("Page.enable")
         call("Page.navigate", url=f"http://127.0.0.1:{web_port}/?url={source}")
-        end, last, png = time.monotonic() + settle_s, None, b""
+        ready = ready or shows_both_vehicles
+        end, was_ready, png = time.monotonic() + settle_s, False, b""
         while time.monotonic() < end:
             time.sleep(2.0)
             png = base64.b64decode(call("Page.captureScreenshot", format="png")["data"])
-            if png == last and shows_both_vehicles(png):
+            now_ready = ready(png)
+            if now_ready and was_ready:
                 break
-            last = png
+            was_ready = now_ready
         ws.close()
         out = work / "rerun_web_viewer.png"
         out.write_bytes(png)

@@ -106,7 +106,10 @@ def test_web_viewer_shows_the_scene(scene_run, tmp_path):
 
     from sim_bridge.recording.rerun_view import TRAFFIC_COLOR
 
-    png = screenshot(scene_run / "run.rrd", chromium, _free_port(), _free_port(), _free_port(), tmp_path)
+    def drawn(data: bytes) -> bool:
+        return shows_both_vehicles(data) and colour_pixels(data, TRAFFIC_COLOR) >= 50
+
+    png = screenshot(scene_run / "run.rrd", chromium, _free_port(), _free_port(), _free_port(), tmp_path, ready=drawn)
     artifacts = Path(os.environ.get("TEST_ARTIFACTS", Path(__file__).resolve().parent.parent / "test-artifacts"))
     artifacts.mkdir(parents=True, exist_ok=True)
     shutil.copy(png, artifacts / "rerun_web_viewer_scene.png")
