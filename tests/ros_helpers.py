@@ -191,6 +191,21 @@ def node_pid(domain: str, ros_name: str) -> int | None:
     return None
 
 
+def dds_segments(pid: int) -> list[Path]:
+    """The Fast DDS shared-memory segments process ``pid`` owns: those whose ``_el`` lock file it holds (its flocks
+    in /proc/locks, found in /dev/shm by inode)."""
+    shm = os.stat("/dev/shm").st_dev
+    dev = f"{os.major(shm):02x}:{os.minor(shm):02x}"
+    inodes = set()
+    for line in Path("/proc/locks").read_text().splitlines():
+        f = line.split()
+        if len(f) > 5 and f[1] == "FLOCK" and f[4] == str(pid) and f[5].rpartition(":")[0] == dev:
+            inodes.add(int(f[5].rpartition(":")[2]))
+    return [Path(e.path[:-3]) for e in os.scandir("/dev/shm")
+            if e.name.startswith("fastrtps_") and e.name.endswith("_el") and not e.name.startswith("fastrtps_port")
+            and e.inode() in inodes]
+
+
 def rosbags_read(folder: Path) -> tuple[int, float]:
     """Messages in the bag (rosbags, an independent reader) and the last odometry time, s."""
     from rosbags.highlevel import AnyReader

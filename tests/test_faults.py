@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 from conftest import REPO
-from ros_helpers import SCRIPT, Spinning, node_pid, node_processes, ros_env, rosbags_read, run_processes
+from ros_helpers import SCRIPT, Spinning, dds_segments, node_pid, node_processes, ros_env, rosbags_read, run_processes
 
 INJECT = Path(__file__).parent / "fault_injection"
 ARTIFACTS = REPO / "test-artifacts"
@@ -69,6 +69,7 @@ class Result:
     bag_messages: int = 0
     bag_last_odom_s: float = -1.0
     struck_at_s: float = -1.0  # simulated time when the fault was injected
+    segments: list[Path] = field(default_factory=list)  # the struck process's Fast DDS shared-memory segments
     error: str = ""
 
 
@@ -119,6 +120,7 @@ def run_case(kind: str, fault: str, root: Path) -> Result:
             res.struck_at_s = watch.t
             t0 = time.time()
             if fault == "SIGKILL":
+                res.segments = dds_segments(pid)
                 os.kill(pid, signal.SIGKILL)
             else:
                 os.kill(pid, signal.SIGSTOP)
@@ -227,6 +229,8 @@ def test_fault(matrix, kind, fault):
         assert expected in r.summary["fault"], where
         if fault != "SIGSTOP 10 s":  # a death the script sees itself, at once
             assert r.noticed_s is not None and 0.0 <= r.noticed_s < NOTICED_S, where
+    if fault == "SIGKILL":  # a killed participant cannot delete its shared-memory segment: the script does
+        assert r.segments and not [p for p in r.segments if p.exists()], f"{r.segments} left in /dev/shm\n{where}"
     if fault != "crash at start":  # the bag opens in an independent reader, and holds the run up to the fault
         assert r.bag_messages > 0, where
         assert r.bag_last_odom_s >= r.struck_at_s - 1.0, where
@@ -349,3 +353,35 @@ def test_a_crash_on_a_host_without_the_core_is_that_hosts_fault(tmp_path):
     assert r.returncode == 20, r.stderr
     assert "/lkv/vehicle_dynamics stopped (exit 1: crashed)" in r.stderr and "stopping this host" in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert not run_processes(env["ROS_DOMAIN_ID"])
+
+
+def test_only_dead_participants_shared_memory_is_removed(tmp_path):
+    """A segment whose lock no process holds and older than the bound goes (with its lock file); one whose lock is
+    held (a live participant), one just made (not locked yet), one without its lock file yet and Fast DDS's ports
+    (reused by number) stay."""
+    import fcntl
+
+    from lane_change_sim.dds_leftovers import remove_leftovers
+
+    def make(name: str, *files: str, age_s: float = 60.0) -> None:
+        for f in (name, *files):
+            (tmp_path / f).write_bytes(b"")
+            os.utime(tmp_path / f, (time.time() - age_s,) * 2)
+
+    dead, live, young, unlocked = (f"fastrtps_{c * 16}" for c in "abcd")
+    make(dead, f"{dead}_el")
+    make(live, f"{live}_el")
+    make(young, f"{young}_el", age_s=0.0)
+    make(unlocked)  # its lock file not made yet
+    make("fastrtps_port10161", "fastrtps_port10161_el", "sem.fastrtps_port10161_mutex")
+    make("fastrtps_0123456789abcdef_el.bak")
+    before = {p.name for p in tmp_path.iterdir()}
+    fd = os.open(tmp_path / f"{live}_el", os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as the owner holds it (flocks of two opens conflict)
+        assert remove_leftovers(tmp_path) == [dead]
+        assert {p.name for p in tmp_path.iterdir()} == before - {dead, f"{dead}_el"}
+    finally:
+        os.close(fd)
+    assert remove_leftovers(tmp_path) == [live]  # released: the owner died
+    assert remove_leftovers(tmp_path, min_age_s=0.0) == [young]

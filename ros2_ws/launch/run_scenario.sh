@@ -218,7 +218,10 @@ stop_all() {  # SIGCONT first: a stopped process handles SIGTERM only once it ru
   for pid in "${PIDS[@]}"; do kill -KILL "$pid" 2>/dev/null; done
   [ ${#PIDS[@]} = 0 ] || wait "${PIDS[@]}" 2>/dev/null  # these only: the converter waits for its go
 }
-trap 'stop_all; exit 130' INT TERM HUP
+remove_dds_leftovers() {  # the shared-memory segments of this machine's dead Fast DDS participants (killed nodes)
+  python3 "$HERE/../src/lane_change_sim/lane_change_sim/dds_leftovers.py" --quiet || true
+}
+trap 'stop_all; remove_dds_leftovers; exit 130' INT TERM HUP
 
 ros_name() {  # a process's name here (lkv-vehicle_dynamics, sim_clock) -> its ROS node name (/lkv/vehicle_dynamics)
   case "$1" in lkv-*|lcv-*) echo "/${1/-//}" ;; *) echo "/$1" ;; esac
@@ -517,6 +520,7 @@ for i in "${obs[@]}"; do
 done
 PIDS=($(for p in "${PIDS[@]}"; do [ "$p" != 0 ] && echo "$p"; done))
 stop_all
+remove_dds_leftovers & LEFTOVERS_PID=$!  # meanwhile: the bag's completion, the Rerun conversion
 if [ -n "$rec_rc" ]; then
   if [ "$rec_rc" != 0 ] && [ "$rec_rc" != 20 ] && [ "$rec_rc" != 28 ] && ls "$OUT"/*.mcap >/dev/null 2>&1; then  # killed or crashed: complete the bag
     echo "run_scenario.sh: the recorder did not close the bag ($rec_rc); reindexing $OUT" >&2
@@ -541,6 +545,7 @@ fi
 if [ -f "$OUT/summary.json" ]; then
   echo "run_scenario.sh: $(python3 -c "import json,sys; s=json.load(open(sys.argv[1])); print(f\"{s['end_reason']} after {s.get('duration', 0):.2f} s (seed {s['seed']})\")" "$OUT/summary.json"); wrote $OUT/summary.json"
 fi
+wait "$LEFTOVERS_PID"
 exit "$status"
 }
 main "$@"
