@@ -164,6 +164,9 @@ def test_a_person_steering_off_the_road_ends_the_run_off_road(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["end_reason"] == "off_road" and summary["off_road"] == "lcv" and not summary["collision"]
     assert summary["final"]["lcv"]["y"] > W + 1.0  # steered away to the left: its footprint crossed the edge at 6.25 m
+    # the clock ended on the supervisor's off_road, not 3 s later on a supervisor that "stopped answering" (a fault
+    # in the bag after the run's end, as before off_road was an end state)
+    assert not (out / "logs" / "clock_fault.json").exists() and "observer_faults" not in summary
     assert not node_processes()
 
 

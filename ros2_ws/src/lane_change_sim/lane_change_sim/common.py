@@ -189,7 +189,8 @@ def status_state(d: DiagnosticArray) -> str:
     return ""
 
 
-END_STATES = ("collision", "completed", "timeout", "fault")
+#: the states a run ends in (each an exit code); off_road too: the clock and the observers end on it
+END_STATES = ("collision", "completed", "timeout", "off_road", "fault")
 _END_WORDS = tuple(s.encode() for s in END_STATES)
 
 
