@@ -567,3 +567,50 @@ def test_a_node_joins_the_domain_only_once_the_clocks_check_is_done(tmp_path):
             if p.poll() is None:
                 p.kill()
                 p.wait()
+
+
+def test_each_node_reads_a_run_topic_once_and_the_run_end_off_the_clock(tmp_path):
+    """The run's graph as the launcher makes it (its nodes given use_sim_time:=true): each node reads each of the
+    run's topics at most once, none keeps a use_sim_time /clock reader (the clock reads no /clock at all), and only
+    the clock and the recorder read the supervisor's every-step /run/status; the others end on the clock's
+    /sim_clock/status, which forwards the supervisor's end.  Before: 13 /clock readers (two in each node and one in
+    the clock), six of /run/status."""
+    from ros_helpers import Spinning
+
+    env = dict(ros_env(), LOG_LEVEL="info")
+    out = tmp_path / "run"
+    p = subprocess.Popen(["bash", str(SCRIPT), "--lkv", "idm", "--lcv", "gt", "--seed", "3", "--duration", "1",
+                          "--start-delay", "3", "--no-rrd", "--out", str(out)], env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    probe = Spinning()
+    probe._start("graph_probe", int(env["ROS_DOMAIN_ID"]))
+    probe._spin_in_background()
+    participants = ["/lkv/vehicle_dynamics", "/lcv/vehicle_dynamics", "/lkv/idm_driver", "/lcv/gt_driver",
+                    "/scenario_supervisor"]
+    topics = ("/clock", "/run/status", "/sim_clock/status", "/lkv/odom", "/lcv/odom", "/lkv/cmd", "/lcv/cmd")
+
+    def readers() -> dict[str, dict[str, int]]:
+        got: dict[str, dict[str, int]] = {}
+        for t in topics:
+            for i in probe.node.get_subscriptions_info_by_topic(t):
+                node = f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+                got.setdefault(t, {})[node] = got.get(t, {}).get(node, 0) + 1
+        return got
+    try:
+        deadline = time.monotonic() + 60  # step 0 is held 3 s once every participant answered: the graph is whole
+        while not (out / "logs" / ".moving").exists():
+            assert time.monotonic() < deadline and p.poll() is None, p.stderr.read() if p.poll() is not None else ""
+            seen = readers()
+            time.sleep(0.1)
+        assert p.wait(timeout=60) == 11, p.stderr.read()  # timeout: seed 3's collision comes at 6.3 s
+    finally:
+        probe.close()
+        if p.poll() is None:
+            p.kill()
+    assert set(seen["/clock"]) == set(participants) | {"/mcap_recorder"}, seen
+    assert set(seen["/run/status"]) == {"/sim_clock", "/mcap_recorder"}, seen
+    assert set(seen["/sim_clock/status"]) == set(participants) | {"/mcap_recorder"}, seen
+    assert all(n == 1 for by_node in seen.values() for n in by_node.values()), seen
+    for log in ("lkv-vehicle_dynamics", "lcv-vehicle_dynamics", "lkv-idm_driver", "lcv-gt_driver"):
+        assert "the run ended (timeout): ending" in (out / "logs" / f"{log}.log").read_text(), log
+    assert not node_processes()

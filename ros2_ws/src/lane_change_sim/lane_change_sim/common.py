@@ -27,6 +27,7 @@ from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String
 
@@ -189,6 +190,14 @@ def status_state(d: DiagnosticArray) -> str:
     return ""
 
 
+def without_sim_clock() -> list[Parameter]:
+    """``parameter_overrides`` for a node that reads simulation time off the /clock bytes and the messages' stamps,
+    never off its ROS clock: ``use_sim_time`` off, whatever the launcher or the command line says, so that
+    rclpy keeps no /clock reader of its own in the node (each reader is a delivery more on every tick: with
+    one less in each of the six nodes on a step's path the lockstep ran 1.17x as many steps a second)."""
+    return [Parameter("use_sim_time", value=False)]
+
+
 #: the states a run ends in (each an exit code); off_road too: the clock and the observers end on it
 END_STATES = ("collision", "completed", "timeout", "off_road", "fault")
 _END_WORDS = tuple(s.encode() for s in END_STATES)
@@ -257,21 +266,23 @@ RUN_END_TOPICS = {"/run/status": "diagnostic_msgs/msg/DiagnosticArray",
 
 
 def stop_on_run_end(node: Node, fed: Collection[str] = ()) -> dict[str, Callable[[bytes], None]]:
-    """Make ``node`` exit once the supervisor or the clock reports the end of the run (code 0), or once
-    the clock has stopped (code 20, the fault's code: it logs why).  Returns the handler of each of
-    ``RUN_END_TOPICS`` (CDR bytes in); the topics in ``fed`` are read by the node itself, which calls their
-    handlers (one reader of a topic per process: each reader more is a delivery more per step)."""
+    """Make ``node`` exit once the clock reports the end of the run on /sim_clock/status (code 0): a fault it
+    found, or the supervisor's end, which the clock forwards there; or once the clock has stopped (code 20, the
+    fault's code: it logs why).  Returns the handler of each of ``RUN_END_TOPICS`` (CDR bytes in); the topics
+    in ``fed`` are read by the node itself, which calls their handlers (one reader of a topic per process: each
+    reader more is a delivery more per step).  /run/status is read only where fed: the supervisor publishes it
+    every step, to every reader."""
     def on_status(data: bytes) -> None:
-        if run_end(data) and getattr(node, "exit_code", None) is None:
+        if (state := run_end(data)) and getattr(node, "exit_code", None) is None:
+            node.get_logger().info(f"the run ended ({state}): ending")
             node.exit_code = 0
 
     def on_clock_stop(message: str) -> None:
         if getattr(node, "exit_code", None) is None:
             node.get_logger().error(f"{message}; ending")
             node.exit_code = EXIT_CODES["fault"]
-    for topic in ("/run/status", "/sim_clock/status"):
-        if topic not in fed:
-            node.create_subscription(DiagnosticArray, topic, on_status, RELIABLE, raw=True)
+    if "/sim_clock/status" not in fed:
+        node.create_subscription(DiagnosticArray, "/sim_clock/status", on_status, RELIABLE, raw=True)
     on_clock = watch_clock(node, on_clock_stop, subscribe="/clock" not in fed)
     return dict(zip(RUN_END_TOPICS, (on_status, on_status, on_clock)))
 

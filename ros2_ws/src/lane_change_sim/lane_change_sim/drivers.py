@@ -49,6 +49,7 @@ from .common import (
     run,
     step_at,
     stop_on_run_end,
+    without_sim_clock,
 )
 
 
@@ -56,7 +57,7 @@ class DriverNode(Node):
     kind = ""
 
     def __init__(self) -> None:
-        super().__init__(f"{self.kind}_driver")
+        super().__init__(f"{self.kind}_driver", parameter_overrides=without_sim_clock())
         ns = self.get_namespace().strip("/")
         self.role = declare(self, "role", ns if ns in ROLES else "lkv", "which vehicle this driver drives", choices=ROLES)
         self.dt = declare(self, "dt", 0.05, "simulation step, s", 0.01, 0.05)

@@ -36,14 +36,15 @@ import time
 from rclpy.clock import Clock as RclClock
 from rclpy.clock import ClockType
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.type_support import check_for_type_support
 
 from sim_bridge.recording.bag_writer import BagWriter, DiskFullError, header_stamp_ns, msgdef, qos_profile
 from sim_bridge.recording.cdr import leading_time_ns
 
-from .common import RUN_END_TOPICS, PolledReader, StartupError, declare, report_ready, run, stop_on_run_end
+from .common import (
+    RUN_END_TOPICS, PolledReader, StartupError, declare, report_ready, run, stop_on_run_end, without_sim_clock,
+)
 
 #: the exit status of a recorder whose disk is full (ENOSPC is 28)
 DISK_FULL = 28
@@ -75,7 +76,7 @@ def _load_run_types() -> None:
 class McapRecorder(Node):
     def __init__(self) -> None:
         # the latest /clock is the recorder's time: no second /clock reader for a node clock
-        super().__init__("mcap_recorder", parameter_overrides=[Parameter("use_sim_time", value=False)])
+        super().__init__("mcap_recorder", parameter_overrides=without_sim_clock())
         out = declare(self, "out", "", "bag folder to create (metadata.yaml and the .mcap file)")
         include = declare(self, "include", ".*", "record topics matching this regular expression")
         exclude = declare(self, "exclude", r"^/(rosout|parameter_events)$", "but not those matching this one")

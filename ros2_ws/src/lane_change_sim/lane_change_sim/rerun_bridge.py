@@ -15,13 +15,14 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import String
 
 from sim_bridge.recording.rerun_view import TOPICS, TRAFFIC_LIST, RunView, blueprint
 
-from .common import LATCHED, RELIABLE, RUN_END_TOPICS, StartupError, declare, report_ready, run, stop_on_run_end
+from .common import (
+    LATCHED, RELIABLE, RUN_END_TOPICS, StartupError, declare, report_ready, run, stop_on_run_end, without_sim_clock,
+)
 
 CLASSES = {"nav_msgs/msg/Odometry": Odometry, "geometry_msgs/msg/AccelStamped": AccelStamped,
            "diagnostic_msgs/msg/DiagnosticArray": DiagnosticArray, "std_msgs/msg/String": String}
@@ -29,7 +30,7 @@ CLASSES = {"nav_msgs/msg/Odometry": Odometry, "geometry_msgs/msg/AccelStamped": 
 
 class RerunBridge(Node):
     def __init__(self) -> None:
-        super().__init__("rerun_bridge", parameter_overrides=[Parameter("use_sim_time", value=False)])
+        super().__init__("rerun_bridge", parameter_overrides=without_sim_clock())
         import rerun as rr
 
         sink = declare(self, "sink", "save", "where the recording goes", choices=("spawn", "serve", "connect", "save"))

@@ -63,12 +63,13 @@ from .common import (
     step_at,
     step_of,
     watch_clock,
+    without_sim_clock,
 )
 
 
 class ScenarioSupervisor(Node):
     def __init__(self) -> None:
-        super().__init__("scenario_supervisor")
+        super().__init__("scenario_supervisor", parameter_overrides=without_sim_clock())
         self.seed = declare(self, "seed", 0, "seed of the initial conditions and the sensing noise", 0, 2**31 - 1)
         condition = declare(self, "condition", "nominal", "nominal or harsh (near-collision start, noisy sensing)",
                             choices=CONDITIONS)

@@ -11,7 +11,8 @@ A participant that does not answer within ``answer_timeout_s`` (``startup_timeou
 step) ends the run: the clock publishes a ``fault`` status naming it on ``/sim_clock/status`` and exits
 with code 20.  A driver that says it is getting ready (``preparing`` on ``/<v>/driver_status``: solving its
 policy on first use) is not silent: step 0 waits for it up to ``prepare_timeout_s``, and the clock logs
-what it waits for.  When the supervisor reports the end of the run, the clock exits with its code.
+what it waits for.  When the supervisor reports the end of the run, the clock forwards it on ``/sim_clock/status`` (where the other
+nodes read the run's end) and exits with its code.
 """
 from __future__ import annotations
 
@@ -48,6 +49,7 @@ from .common import (
     status_state,
     step_at,
     step_of,
+    without_sim_clock,
     write_file,
 )
 
@@ -83,7 +85,7 @@ def to_blame(k: int, seen: dict[str, int], accel_seen: dict[str, int], waiting_f
 
 class SimClock(Node):
     def __init__(self) -> None:
-        super().__init__("sim_clock")
+        super().__init__("sim_clock", parameter_overrides=without_sim_clock())
         self.dt = declare(self, "dt", 0.05, "simulation step, s", 0.01, 0.05)
         self.mode = declare(self, "mode", "lockstep", "lockstep or realtime", choices=("lockstep", "realtime"))
         self.speed = declare(self, "speed", 1.0, "real-time mode: simulated seconds per wall second", 0.05, 20.0)
@@ -229,6 +231,9 @@ class SimClock(Node):
         if state and self.exit_code is None:
             message = deserialize_message(data, DiagnosticArray).status[0].message
             self.get_logger().info(f"run ended by the supervisor: {message}")
+            # the run's other nodes read its end here: none of them reads the supervisor's every-step status
+            self.status_pub.publish(status_msg("sim_clock", state, f"run ended by the supervisor: {message}", self.k,
+                                               self.dt_ns, {"forwarded": "/run/status"}))
             self.exit_code = EXIT_CODES[state]
             return
         self._answer("run/status", leading_time_ns(data))

@@ -38,12 +38,13 @@ from .common import (
     stop_on_run_end,
     to_odometry,
     traffic_name,
+    without_sim_clock,
 )
 
 
 class TrafficPlayer(Node):
     def __init__(self) -> None:
-        super().__init__("traffic_player")
+        super().__init__("traffic_player", parameter_overrides=without_sim_clock())
         key = declare(self, "scene", "", "the scene, as policy-tools scenes prints it (FILE:LCV_ID@Ts)")
         data = declare(self, "data", "", "the data folder scene files are relative to ('' = $LANE_CHANGE_DATA or "
                        "../shared/data)")
@@ -72,13 +73,14 @@ class TrafficPlayer(Node):
         if self.mode == "idm":
             for r in ROLES:
                 self.create_subscription(Odometry, f"/{r}/odom", lambda m, r=r: self._on_modelled(r, m), RELIABLE)
-        stop_on_run_end(self)
+        self.run_end = stop_on_run_end(self, fed={"/clock"})  # its /clock reader feeds the clock watchdog too
 
     def _on_modelled(self, role: str, m: Odometry) -> None:
         self.modelled[role][step_of(m.header.stamp, self.dt_ns)] = m
         self._publish()
 
     def _on_clock(self, data: bytes) -> None:
+        self.run_end["/clock"](data)
         k = step_at(leading_time_ns(data), self.dt_ns)
         if k in self.sent:  # the clock repeats a step while it waits: repeat the answer
             for pub, m in self.sent[k]:

@@ -45,12 +45,13 @@ from .common import (
     step_of,
     stop_on_run_end,
     to_odometry,
+    without_sim_clock,
 )
 
 
 class VehicleDynamics(Node):
     def __init__(self) -> None:
-        super().__init__("vehicle_dynamics")
+        super().__init__("vehicle_dynamics", parameter_overrides=without_sim_clock())
         ns = self.get_namespace().strip("/")
         self.role = declare(self, "role", ns if ns in ROLES else "lkv", "which vehicle this is", choices=ROLES)
         self.dt = declare(self, "dt", 0.05, "simulation step, s", 0.01, 0.05)
@@ -85,7 +86,7 @@ class VehicleDynamics(Node):
             other = "lcv" if self.role == "lkv" else "lkv"
             self.create_subscription(Odometry, f"/{other}/odom", self._on_other_odom, RELIABLE)
             self.create_timer(0.02, self._watchdog, clock=RclClock(clock_type=ClockType.STEADY_TIME))
-        stop_on_run_end(self)
+        self.run_end = stop_on_run_end(self, fed={"/clock"})  # its /clock reader feeds the clock watchdog too
 
     def _on_initial(self, msg: String) -> None:
         if self.model is not None:
@@ -101,6 +102,7 @@ class VehicleDynamics(Node):
         self._maybe_publish()
 
     def _on_clock(self, data: bytes) -> None:
+        self.run_end["/clock"](data)
         k = step_at(leading_time_ns(data), self.dt_ns)
         self.clock_k = max(self.clock_k, k)
         if k == self.published and self.last is not None:
