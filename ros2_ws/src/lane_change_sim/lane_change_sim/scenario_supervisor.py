@@ -257,7 +257,8 @@ class ScenarioSupervisor(Node):
         self.status_pub.publish(status_msg("scenario_supervisor", state, message, k, self.dt_ns, values))
 
     def _on_clock_status(self, d: DiagnosticArray) -> None:
-        if status_state(d) == "fault" and self.exit_code is None:
+        forwarded = any(kv.key == "forwarded" for kv in d.status[0].values)  # this supervisor's own end, replayed
+        if status_state(d) == "fault" and not forwarded and self.exit_code is None:
             node = next((kv.value for kv in d.status[0].values if kv.key == "node"), "")
             self._finish("fault", self.k, d.status[0].message, node=node)
 
