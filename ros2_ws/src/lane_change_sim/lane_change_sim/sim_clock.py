@@ -112,6 +112,9 @@ class SimClock(Node):
         self.seen = {t: -1 for t in self.topics}
         self.answer_s = {t: 0.0 for t in self.topics}  # wall time from each tick to each topic's answer, summed
         self.answer_n = {t: 0 for t in self.topics}
+        # the current step's answers (topic -> s after its tick), summed in once the clock moves past the step: the
+        # last step's answers, after the run's last tick, would not be in the steps' wall time
+        self.step_answers: dict[str, float] = {}
         self.accel_seen = {r: -1 for r in ROLES}
         # when each vehicle's state and acceleration last came (repeats included): a live vehicle repeats its answer
         # on each repeated step, a stopped one does not
@@ -221,8 +224,7 @@ class SimClock(Node):
         if topic in self.seen and t_ns is not None:
             step = step_at(t_ns, self.dt_ns)
             if step == self.k > self.seen[topic] and self.k > 0:  # this step's first answer on the topic
-                self.answer_s[topic] += time.monotonic() - self.last_tick
-                self.answer_n[topic] += 1
+                self.step_answers[topic] = time.monotonic() - self.last_tick
             self.seen[topic] = max(self.seen[topic], step)
         self._try_advance()
 
@@ -261,6 +263,10 @@ class SimClock(Node):
             self.first_tick = time.monotonic()
             if self.moving_file:
                 write_file(self, self.moving_file)
+        for t, s in self.step_answers.items():
+            self.answer_s[t] += s
+            self.answer_n[t] += 1
+        self.step_answers = {}
         self.k += 1
         self.last_tick = time.monotonic()
         self.waiting_since = self.last_tick
