@@ -25,6 +25,7 @@ from geometry_msgs.msg import AccelStamped
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock as RclClock
 from rclpy.clock import ClockType
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
@@ -81,6 +82,11 @@ def to_blame(k: int, seen: dict[str, int], accel_seen: dict[str, int], waiting_f
         # step (every 0.5 s) is the one that stopped.
         missing = [f"{r}/odom" for r in ROLES if quiet_s[r] > 1.5] or missing
     return missing
+
+
+#: how long the clock waits, at the run's end, for its readers to acknowledge the end it forwards (a lost
+#: sample is resent on the next heartbeat: 50 ms with config/fastdds_network.xml)
+END_ACK_S = 1.0
 
 
 class SimClock(Node):
@@ -236,6 +242,9 @@ class SimClock(Node):
             # the run's other nodes read its end here: none of them reads the supervisor's every-step status
             self.status_pub.publish(status_msg("sim_clock", state, f"run ended by the supervisor: {message}", self.k,
                                                self.dt_ns, {"forwarded": "/run/status"}))
+            # before this writer goes: a sample lost on a network link is resent only while it exists
+            if not self.status_pub.wait_for_all_acked(Duration(seconds=END_ACK_S)):
+                self.get_logger().warning(f"not every reader acknowledged the run's end within {END_ACK_S:g} s")
             self.exit_code = EXIT_CODES[state]
             return
         self._answer("run/status", leading_time_ns(data))
