@@ -424,6 +424,37 @@ def test_rrd_verifies_and_holds_the_positions(recorded):
         assert last[1] == pytest.approx(summary["final"][role]["y"], abs=1e-4)
 
 
+def test_the_view_logs_the_runs_end_once_and_the_clocks_faults():
+    """The Rerun view's text log of the run: the supervisor's end (not its every-step "running"), a fault of the
+    clock's own, and not the clock's forwarded copy of the supervisor's end (it would say the end twice)."""
+    import rerun as rr
+
+    from lane_change_sim.common import status_msg
+    from sim_bridge.recording.rerun_view import RunView
+
+    class Stream:  # what the view logs, as (entity path, text)
+        def __init__(self) -> None:
+            self.texts: list[tuple[str, str]] = []
+
+        def log(self, path: str, what, static: bool = False) -> None:
+            if isinstance(what, rr.TextLog):
+                self.texts.append((path, str(what.text.as_arrow_array()[0])))
+
+        def set_time(self, *args, **kwargs) -> None:
+            pass
+    rec = Stream()
+    view = RunView(rec)
+    dt = 50_000_000
+    view.on_message("/run/status", status_msg("scenario_supervisor", "running", "running", 1, dt))
+    view.on_message("/sim_clock/status", status_msg("sim_clock", "fault", "/lkv/odom stopped answering", 2, dt,
+                                                     {"node": "/lkv/vehicle_dynamics"}))
+    view.on_message("/run/status", status_msg("scenario_supervisor", "collision", "run ended: collision", 3, dt))
+    view.on_message("/sim_clock/status", status_msg("sim_clock", "collision", "run ended by the supervisor: ...", 3, dt,
+                                                     {"forwarded": "/run/status"}))
+    assert rec.texts == [("run/status", "fault: /lkv/odom stopped answering"),
+                         ("run/status", "collision: run ended: collision")]
+
+
 def test_a_converter_started_ahead_waits_for_its_mark_then_writes_the_runs_rrd(recorded, tmp_path):
     """run_scenario.sh starts ``bag_tools to-rrd --after MARK`` beside the run: it loads (Rerun's SDK), says so, and
     writes nothing until MARK exists; then its .rrd holds the same positions as the run's (every step)."""

@@ -133,7 +133,9 @@ class RunView:
         if topic in ("/run/status", "/sim_clock/status"):
             st = msg.status[0]
             state = next((kv.value for kv in st.values if kv.key == "state"), "")
-            if (state != "running" if topic == "/run/status" else not any(kv.key == "forwarded" for kv in st.values)):
+            # the supervisor's ends and the clock's faults; not the clock's copy of the supervisor's end (``forwarded``)
+            forwarded = any(kv.key == "forwarded" for kv in st.values)
+            if (state != "running") if topic == "/run/status" else not forwarded:
                 self.rec.log("run/status", rr.TextLog(f"{state}: {st.message}", level=STATUS_LEVEL.get(state, "INFO")))
             return
         role, kind = parts[0], parts[1]

@@ -11,8 +11,8 @@ A participant that does not answer within ``answer_timeout_s`` (``startup_timeou
 step) ends the run: the clock publishes a ``fault`` status naming it on ``/sim_clock/status`` and exits
 with code 20.  A driver that says it is getting ready (``preparing`` on ``/<v>/driver_status``: solving its
 policy on first use) is not silent: step 0 waits for it up to ``prepare_timeout_s``, and the clock logs
-what it waits for.  When the supervisor reports the end of the run, the clock forwards it on ``/sim_clock/status`` (where the other
-nodes read the run's end) and exits with its code.
+what it waits for.  When the supervisor reports the end of the run, the clock forwards it on
+``/sim_clock/status`` (where the other nodes read the run's end) and exits with its code.
 """
 from __future__ import annotations
 
