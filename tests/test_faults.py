@@ -239,31 +239,29 @@ def test_fault(matrix, kind, fault):
 ANSWERS = ("lkv/odom", "lcv/odom", "lkv/cmd", "lcv/cmd", "run/status")
 
 
-@pytest.mark.parametrize("case, at_23, accels, waiting, quiet, blamed", [
+@pytest.mark.parametrize("case, at_23, waiting, quiet, blamed", [
     # the LKV's driver stopped before it published step 23's command: the clock waits for it alone
-    ("driver stopped", {"lkv/odom": 23, "lcv/odom": 23, "lcv/cmd": 23, "run/status": 23}, (23, 23), {}, (0.0, 0.0),
-     ["lkv/cmd"]),
+    ("driver stopped", {"lkv/odom": 23, "lcv/odom": 23, "lcv/cmd": 23, "run/status": 23}, {}, (0.0, 0.0), ["lkv/cmd"]),
     # ... stopped while publishing step 22's: the command reached the clock (now at 23), not the vehicle, which
     # says it waits for it; all else of step 23 waits on that vehicle (seen in a fault matrix: the vehicle named)
-    ("driver stopped mid-publish", {"lcv/odom": 23}, (22, 23), {"lkv": 22}, (0.0, 0.0), ["lkv/cmd"]),
+    ("driver stopped mid-publish", {"lcv/odom": 23}, {"lkv": 22}, (0.0, 0.0), ["lkv/cmd"]),
     # the LKV's vehicle stopped: it alone is named, not the drivers and the supervisor waiting on its state
-    ("vehicle stopped", {"lcv/odom": 23}, (22, 23), {}, (0.0, 0.0), ["lkv/odom"]),
+    ("vehicle stopped", {"lcv/odom": 23}, {}, (0.0, 0.0), ["lkv/odom"]),
     # an old wait of the vehicle's (step 10) does not excuse it
-    ("vehicle stopped, old wait", {"lcv/odom": 23}, (22, 23), {"lkv": 10}, (0.0, 0.0), ["lkv/odom"]),
-    # both states in, the supervisor lacks an acceleration: the vehicle whose acceleration is out
-    ("accel missing", {"lkv/odom": 23, "lcv/odom": 23, "lkv/cmd": 23, "lcv/cmd": 23}, (23, 22), {}, (0.0, 0.0),
-     ["lcv/accel"]),
-    # all in but the status: a vehicle silent through the repeats stopped while it published; else the supervisor
-    ("vehicle stopped mid-publish", {t: 23 for t in ANSWERS[:4]}, (23, 23), {}, (0.2, 2.0), ["lcv/odom"]),
-    ("supervisor stopped", {t: 23 for t in ANSWERS[:4]}, (23, 23), {}, (0.2, 0.3), ["run/status"]),
+    ("vehicle stopped, old wait", {"lcv/odom": 23}, {"lkv": 10}, (0.0, 0.0), ["lkv/odom"]),
+    # all in but the status: a vehicle silent through the repeats stopped while it published its state or before
+    # its acceleration, which the supervisor waits for; else the supervisor
+    ("vehicle stopped mid-publish", {t: 23 for t in ANSWERS[:4]}, {}, (0.2, 2.0), ["lcv/odom"]),
+    ("vehicle stopped before its acceleration", {t: 23 for t in ANSWERS[:4]}, {}, (1.6, 0.2), ["lkv/odom"]),
+    ("supervisor stopped", {t: 23 for t in ANSWERS[:4]}, {}, (0.2, 0.3), ["run/status"]),
 ])
-def test_the_clock_blames_the_participant_that_stopped(case, at_23, accels, waiting, quiet, blamed):
+def test_the_clock_blames_the_participant_that_stopped(case, at_23, waiting, quiet, blamed):
     """Which of step 23's missing answers the clock names (``to_blame``), from what each participant last answered
     (step 22 unless said), worked by hand for each way a participant can stop."""
     from lane_change_sim.sim_clock import to_blame
 
     seen = {t: at_23.get(t, 22) for t in ANSWERS}
-    assert to_blame(23, seen, dict(zip(("lkv", "lcv"), accels)), waiting, dict(zip(("lkv", "lcv"), quiet))) == blamed
+    assert to_blame(23, seen, waiting, dict(zip(("lkv", "lcv"), quiet))) == blamed
 
 
 @pytest.mark.parametrize("node", ["scenario_supervisor", "mcap_recorder"])

@@ -571,10 +571,10 @@ def test_a_node_joins_the_domain_only_once_the_clocks_check_is_done(tmp_path):
 
 def test_each_node_reads_a_run_topic_once_and_the_run_end_off_the_clock(tmp_path):
     """The run's graph as the launcher makes it (its nodes given use_sim_time:=true): each node reads each of the
-    run's topics at most once, none keeps a use_sim_time /clock reader (the clock reads no /clock at all), and only
-    the clock and the recorder read the supervisor's every-step /run/status; the others end on the clock's
-    /sim_clock/status, which forwards the supervisor's end.  Before: 13 /clock readers (two in each node and one in
-    the clock), six of /run/status."""
+    run's topics at most once, none keeps a use_sim_time /clock reader (the clock reads no /clock at all), only
+    the clock and the recorder read the supervisor's every-step /run/status (the others end on the clock's
+    /sim_clock/status, which forwards the supervisor's end), and the clock reads no accelerations.  Before: 13
+    /clock readers (two in each node and one in the clock), six of /run/status, three of each /accel."""
     from ros_helpers import Spinning
 
     env = dict(ros_env(), LOG_LEVEL="info")
@@ -587,7 +587,8 @@ def test_each_node_reads_a_run_topic_once_and_the_run_end_off_the_clock(tmp_path
     probe._spin_in_background()
     participants = ["/lkv/vehicle_dynamics", "/lcv/vehicle_dynamics", "/lkv/idm_driver", "/lcv/gt_driver",
                     "/scenario_supervisor"]
-    topics = ("/clock", "/run/status", "/sim_clock/status", "/lkv/odom", "/lcv/odom", "/lkv/cmd", "/lcv/cmd")
+    topics = ("/clock", "/run/status", "/sim_clock/status", "/lkv/odom", "/lcv/odom", "/lkv/cmd", "/lcv/cmd",
+              "/lkv/accel", "/lcv/accel")
 
     def readers() -> dict[str, dict[str, int]]:
         got: dict[str, dict[str, int]] = {}
@@ -610,6 +611,9 @@ def test_each_node_reads_a_run_topic_once_and_the_run_end_off_the_clock(tmp_path
     assert set(seen["/clock"]) == set(participants) | {"/mcap_recorder"}, seen
     assert set(seen["/run/status"]) == {"/sim_clock", "/mcap_recorder"}, seen
     assert set(seen["/sim_clock/status"]) == set(participants) | {"/mcap_recorder"}, seen
+    # the accelerations go to the supervisor, which judges them, and the recorder: not to the clock, whose every
+    # reception is on the chain's first hop (its blame reads the vehicles' repeats of their states instead)
+    assert set(seen["/lkv/accel"]) == set(seen["/lcv/accel"]) == {"/scenario_supervisor", "/mcap_recorder"}, seen
     assert all(n == 1 for by_node in seen.values() for n in by_node.values()), seen
     for log in ("lkv-vehicle_dynamics", "lcv-vehicle_dynamics", "lkv-idm_driver", "lcv-gt_driver"):
         assert "the run ended (timeout): ending" in (out / "logs" / f"{log}.log").read_text(), log

@@ -54,32 +54,29 @@ from .common import (
     write_file,
 )
 
-OWNERS = {"lkv/odom": "/lkv/vehicle_dynamics", "lcv/odom": "/lcv/vehicle_dynamics", "lkv/accel": "/lkv/vehicle_dynamics",
-          "lcv/accel": "/lcv/vehicle_dynamics", "lkv/cmd": "the LKV's driver",
+OWNERS = {"lkv/odom": "/lkv/vehicle_dynamics", "lcv/odom": "/lcv/vehicle_dynamics", "lkv/cmd": "the LKV's driver",
           "lcv/cmd": "the LCV's driver", "run/status": "/scenario_supervisor", "traffic/status": "/traffic_player"}
 
 
-def to_blame(k: int, seen: dict[str, int], accel_seen: dict[str, int], waiting_for_cmd: dict[str, int],
-             quiet_s: dict[str, float]) -> list[str]:
+def to_blame(k: int, seen: dict[str, int], waiting_for_cmd: dict[str, int], quiet_s: dict[str, float]) -> list[str]:
     """The topics (``lkv/odom``, ``lcv/cmd``, ``run/status`` ...) whose publishers stopped answering step ``k``,
-    from the latest step heard on each (``seen``; ``accel_seen`` by role), the step each vehicle said it still
-    waits for its driver's command of (``waiting_for_cmd``) and how long each vehicle has been silent
-    (``quiet_s``, wall s: a live one answers each repeat of the step).  Every answer of a step needs both
-    vehicles' states, so a vehicle that did not move holds up the others and is named alone, unless it waits
-    for its driver's command of step k - 1 (the driver stopped while publishing it: it reached this clock, not
-    the vehicle), and then that driver is; the supervisor is named only when the vehicles' states and
-    accelerations it judges are all out."""
+    from the latest step heard on each (``seen``), the step each vehicle said it still waits for its driver's
+    command of (``waiting_for_cmd``) and how long each vehicle has been silent (``quiet_s``, wall s: a live one
+    answers each repeat of the step).  Every answer of a step needs both vehicles' states, so a vehicle that did
+    not move holds up the others and is named alone, unless it waits for its driver's command of step k - 1 (the
+    driver stopped while publishing it: it reached this clock, not the vehicle), and then that driver is; the
+    supervisor is named only when no vehicle has fallen silent (one stopped after its state, before or while
+    publishing its acceleration, which the supervisor waits for, stops answering the repeats too)."""
     missing = [t for t, s in seen.items() if s < k]
     waited_on = [f"{t.split('/')[0]}/cmd" for t in missing
                  if t.endswith("/odom") and waiting_for_cmd.get(t.split("/")[0]) == k - 1]
     stalled = [t for t in missing if t.endswith("/odom") and f"{t.split('/')[0]}/cmd" not in waited_on]
     missing = list(dict.fromkeys(waited_on + stalled or missing))
-    if "run/status" in missing:  # the supervisor judges a step once both vehicles' accelerations are in too
-        missing = [f"{r}/accel" for r in ROLES if accel_seen[r] < k] or missing
     if missing == ["run/status"]:
-        # a vehicle stopped while it published reaches some readers, not others: this clock can have its state
-        # and acceleration while the supervisor lacks one.  A vehicle silent through this clock's repeats of the
-        # step (every 0.5 s) is the one that stopped.
+        # the supervisor judges a step once it has both vehicles' states and accelerations, and a vehicle stopped
+        # while it published reaches some readers, not others: this clock can have its state while the
+        # supervisor lacks it or its acceleration.  A vehicle silent through this clock's repeats of the step
+        # (every 0.5 s) is the one that stopped.
         missing = [f"{r}/odom" for r in ROLES if quiet_s[r] > 1.5] or missing
     return missing
 
@@ -121,10 +118,10 @@ class SimClock(Node):
         # the current step's answers (topic -> s after its tick), summed in once the clock moves past the step: the
         # last step's answers, after the run's last tick, would not be in the steps' wall time
         self.step_answers: dict[str, float] = {}
-        self.accel_seen = {r: -1 for r in ROLES}
-        # when each vehicle's state and acceleration last came (repeats included): a live vehicle repeats its answer
-        # on each repeated step, a stopped one does not
-        self.heard = {f"{r}/{t}": 0.0 for r in ROLES for t in ("odom", "accel")}
+        # when each vehicle's state last came (repeats included): a live vehicle repeats its answer on each repeated
+        # step, a stopped one does not (its accelerations are not read here: two deliveries a step fewer on this
+        # clock, the chain's first hop; the blame does not need them)
+        self.heard = {f"{r}/odom": 0.0 for r in ROLES}
         self.k = 0
         self.exit_code = None
         self.started = self.waiting_since = self.last_repeat = time.monotonic()
@@ -150,9 +147,6 @@ class SimClock(Node):
             self.create_subscription(Odometry, f"/{r}/odom", lambda b, t=f"{r}/odom": self._answer(t, leading_time_ns(b)),
                                      RELIABLE, raw=True)
             self.create_subscription(AccelStamped, f"/{r}/cmd", lambda b, t=f"{r}/cmd": self._answer(t, leading_time_ns(b)),
-                                     RELIABLE, raw=True)
-            # not awaited (the supervisor's status implies it), but the supervisor waits for it: for the blame
-            self.create_subscription(AccelStamped, f"/{r}/accel", lambda b, r=r: self._on_accel(r, leading_time_ns(b)),
                                      RELIABLE, raw=True)
         self.create_subscription(DiagnosticArray, "/run/status", self._on_status, RELIABLE, raw=True)
         if traffic:
@@ -219,11 +213,6 @@ class SimClock(Node):
             self.last_prepare_log = now
             self.get_logger().warning(f"step 0 waits for {name}, which is getting ready: {message}: {progress}")
 
-    def _on_accel(self, role: str, t_ns: int | None) -> None:
-        self.heard[f"{role}/accel"] = time.monotonic()
-        if t_ns is not None:
-            self.accel_seen[role] = max(self.accel_seen[role], step_at(t_ns, self.dt_ns))
-
     def _answer(self, topic: str, t_ns: int | None) -> None:
         if topic in self.heard:
             self.heard[topic] = time.monotonic()
@@ -260,7 +249,7 @@ class SimClock(Node):
             self.all_answered = True
             self.answered_at = time.monotonic()
             self.started = max(self.started, self.answered_at)
-            for t in self.topics + [f"{r}/accel" for r in ROLES]:
+            for t in self.topics:
                 names = publisher_nodes(self, "/" + t)
                 if names:
                     self.owner_names[t] = ",".join(names)
@@ -321,8 +310,8 @@ class SimClock(Node):
             if self.exit_code is not None:
                 return
         if waited > limit:
-            quiet = {r: now - max(self.heard[f"{r}/odom"], self.heard[f"{r}/accel"]) for r in ROLES}
-            missing = to_blame(self.k, self.seen, self.accel_seen, self.waiting_for_cmd, quiet)
+            quiet = {r: now - self.heard[f"{r}/odom"] for r in ROLES}
+            missing = to_blame(self.k, self.seen, self.waiting_for_cmd, quiet)
             nodes = [self._owner(t) for t in missing] + [f"/{o}" for o in sorted(self.awaited)]
             names = ", ".join([f"{n} ({'/' + t})" for n, t in zip(nodes, missing)]
                               + [f"/{o} (/observers/ready)" for o in sorted(self.awaited)])
