@@ -611,8 +611,8 @@ def test_each_node_reads_a_run_topic_once_and_the_run_end_off_the_clock(tmp_path
     assert set(seen["/clock"]) == set(participants) | {"/mcap_recorder"}, seen
     assert set(seen["/run/status"]) == {"/sim_clock", "/mcap_recorder"}, seen
     assert set(seen["/sim_clock/status"]) == set(participants) | {"/mcap_recorder"}, seen
-    # the accelerations go to the supervisor, which judges them, and the recorder: not to the clock, whose every
-    # reception is on the chain's first hop (its blame reads the vehicles' repeats of their states instead)
+    # the accelerations go to the supervisor, which judges them, and the recorder: not to the clock (its blame
+    # reads the vehicles' repeats of their states instead)
     assert set(seen["/lkv/accel"]) == set(seen["/lcv/accel"]) == {"/scenario_supervisor", "/mcap_recorder"}, seen
     assert all(n == 1 for by_node in seen.values() for n in by_node.values()), seen
     for log in ("lkv-vehicle_dynamics", "lcv-vehicle_dynamics", "lkv-idm_driver", "lcv-gt_driver"):

@@ -119,8 +119,7 @@ class SimClock(Node):
         # last step's answers, after the run's last tick, would not be in the steps' wall time
         self.step_answers: dict[str, float] = {}
         # when each vehicle's state last came (repeats included): a live vehicle repeats its answer on each repeated
-        # step, a stopped one does not (its accelerations are not read here: two deliveries a step fewer on this
-        # clock, the chain's first hop; the blame does not need them)
+        # step, a stopped one does not (its accelerations are not read here: the blame does not need them)
         self.heard = {f"{r}/odom": 0.0 for r in ROLES}
         self.k = 0
         self.exit_code = None
