@@ -599,6 +599,7 @@ def test_each_node_reads_a_run_topic_once_and_the_run_end_off_the_clock(tmp_path
         return got
     try:
         deadline = time.monotonic() + 60  # step 0 is held 3 s once every participant answered: the graph is whole
+        seen: dict[str, dict[str, int]] = {}
         while not (out / "logs" / ".moving").exists():
             assert time.monotonic() < deadline and p.poll() is None, p.stderr.read() if p.poll() is not None else ""
             seen = readers()
