@@ -39,6 +39,7 @@ RUNS = {
     "idm_gt": ["--lkv", "idm", "--lcv", "gt"],
     "rerun": ["--lkv", "sdp", "--lcv", "sdp", "--rerun", "save"],
     "human": ["--lkv", "sdp", "--lcv", "human", "--input", "joystick", "--no-joy-publisher", "--duration", "14"],
+    "composed": ["--lkv", "sdp", "--lcv", "sdp", "--compose"],
 }
 KINDS = {
     "sim_clock": ("sdp", "/sim_clock"),
@@ -51,7 +52,10 @@ KINDS = {
     "mcap_recorder": ("sdp", "/mcap_recorder"),
     "rerun_bridge": ("rerun", "/rerun_bridge"),
     "teleop_joystick": ("human", "/lcv/teleop_joystick"),
+    "simulator": ("composed", "/lkv/simulator"),  # --compose: the LKV's dynamics and driver in one process
 }
+#: the node a stopped process is named by, where not its own name: the clock names the node whose answer it misses
+STOPPED_NAMED = {"simulator": "/lkv/vehicle_dynamics"}
 FAULTS = ("SIGKILL", "SIGSTOP 10 s", "crash at start")
 OBSERVERS = ("mcap_recorder", "rerun_bridge")
 
@@ -223,7 +227,8 @@ def test_fault(matrix, kind, fault):
         assert any(e["state"] == "driving" and "back" in e["reason"] for e in events), events
     else:
         assert r.rc == 20, where
-        assert r.summary["end_reason"] == "fault" and r.summary["node"] == ros_name, where
+        named = STOPPED_NAMED.get(kind, ros_name) if fault == "SIGSTOP 10 s" else ros_name
+        assert r.summary["end_reason"] == "fault" and r.summary["node"] == named, where
         expected = {"SIGKILL": "killed by signal 9", "crash at start": "crashed",
                     "SIGSTOP 10 s": "stopped answering" if kind != "sim_clock" else "no /clock"}[fault]
         assert expected in r.summary["fault"], where

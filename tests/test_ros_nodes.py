@@ -31,11 +31,13 @@ from ros_helpers import (  # noqa: E402
     worker_domains,
 )
 
-@pytest.mark.parametrize("lkv,lcv,seed", [("sdp", "sdp", 7), ("idm", "gt", 3),
-                                          pytest.param("highway:idm", "sumo:lc2013", 3, id="peers")])
-def test_networked_run_matches_the_core_step_for_step(tmp_path, lkv, lcv, seed):
+@pytest.mark.parametrize("lkv,lcv,seed,compose", [("sdp", "sdp", 7, False), ("idm", "gt", 3, False),
+                                                  pytest.param("highway:idm", "sumo:lc2013", 3, False, id="peers"),
+                                                  pytest.param("sdp", "gt", 5, True, id="composed")])
+def test_networked_run_matches_the_core_step_for_step(tmp_path, lkv, lcv, seed, compose):
     """Each pair's nodes over DDS equal the batch core's run; the peers (peer_driver: HighwayEnv's IDM against a
-    SUMO lane changer, each library in its own node) too."""
+    SUMO lane changer, each library in its own node) too; and each vehicle with its driver in one process
+    (``--compose``: the ``simulator`` executable)."""
     if ":" in lkv:
         pytest.importorskip("libsumo", reason="the peers need libsumo and highway-env: pip install -e '.[peers]'")
         pytest.importorskip("highway_env", reason="the peers need libsumo and highway-env: pip install -e '.[peers]'")
@@ -46,7 +48,7 @@ def test_networked_run_matches_the_core_step_for_step(tmp_path, lkv, lcv, seed):
     rec = Listener(int(env["ROS_DOMAIN_ID"]))  # on the domain before any node of the run
     try:
         r = run_script(["--lkv", lkv, "--lcv", lcv, "--seed", str(seed), "--out", str(tmp_path / "run"),
-                  "--start-delay", "3"], env)
+                  "--start-delay", "3", *(["--compose"] if compose else [])], env)
         time.sleep(0.5)
     finally:
         rec.close()
@@ -74,6 +76,10 @@ def test_networked_run_matches_the_core_step_for_step(tmp_path, lkv, lcv, seed):
     ticks = np.unique(rec.clock)
     assert np.all(np.diff(ticks) == 50_000_000) and len(ticks) >= direct["steps"] - 1
     assert_odometry_is_the_trace(rec.odom, direct)
+    logs = {f.name for f in (tmp_path / "run" / "logs").glob("*.log")}
+    per_role = {f"{r}-simulator.log" for r in ("lkv", "lcv")} if compose else \
+        {f"{r}-vehicle_dynamics.log" for r in ("lkv", "lcv")}
+    assert per_role <= logs and not ({"lkv-simulator.log", "lkv-vehicle_dynamics.log"} - per_role) & logs, logs
     assert not node_processes()
 
 
@@ -90,6 +96,14 @@ def test_mismatched_policy_stops_the_run_at_start(tmp_path):
     n = subprocess.run([Path(sys.executable).parent / "sdp_driver", "--ros-args", "-r", "__ns:=/lkv", "-p",
                         f"policy:={lcv_policy}"], env=ros_env(), capture_output=True, text=True, timeout=60)
     assert n.returncode == 2 and "is an LCV policy, but this driver drives the LKV" in n.stderr, n.stderr
+    # and so does the simulator (its vehicle made first, then let go), which takes one driver kind
+    sim = Path(sys.executable).parent / "simulator"
+    n = subprocess.run([sim, "sdp", "--ros-args", "-r", "__ns:=/lkv", "-p", f"policy:={lcv_policy}"], env=ros_env(),
+                       capture_output=True, text=True, timeout=60)
+    assert n.returncode == 2 and "is an LCV policy, but this driver drives the LKV" in n.stderr, n.stderr
+    n = subprocess.run([sim, "mpc", "--ros-args", "-r", "__ns:=/lkv"], env=ros_env(), capture_output=True, text=True,
+                       timeout=60)
+    assert n.returncode == 2 and "one driver kind (sdp, idm, gt, peer) before --ros-args, got ['mpc']" in n.stderr, n.stderr
     assert not node_processes()
     env = ros_env()
     del env["ROS_DOMAIN_ID"]  # unset: the run takes a domain of its own and says which
@@ -109,8 +123,8 @@ def test_colcon_build(tmp_path):
     r = subprocess.run([colcon, "build"], cwd=ws, capture_output=True, text=True, timeout=300, env=ros_env())
     assert r.returncode == 0, r.stdout + r.stderr
     lib = ws / "install" / "lane_change_sim" / "lib" / "lane_change_sim"
-    for exe in ("sim_clock", "vehicle_dynamics", "sdp_driver", "idm_driver", "gt_driver", "scenario_supervisor",
-                "mcap_recorder", "bag_player", "rerun_bridge", "bag_tools"):
+    for exe in ("sim_clock", "vehicle_dynamics", "sdp_driver", "idm_driver", "gt_driver", "simulator",
+                "scenario_supervisor", "mcap_recorder", "bag_player", "rerun_bridge", "bag_tools"):
         assert (lib / exe).is_file(), exe
     assert (ws / "install" / "lane_change_sim" / "share" / "ament_index" / "resource_index" / "packages"
             / "lane_change_sim").is_file()

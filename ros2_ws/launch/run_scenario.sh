@@ -59,12 +59,15 @@ options:
                            the viewer are waited for anyway
   --only GROUPS            start only some of: lkv (its dynamics and driver), lcv, core (clock and
                            supervisor), comma-separated; e.g. one host runs --only lkv, the other --only core,lcv
+  --compose                each vehicle's dynamics and its driver in one process (`simulator`, as each of the
+                           paper's simulators hosts a car and its driver): the same nodes and topics, two
+                           processes fewer, a faster lockstep; a crash of either node ends both (not for human)
 EOF
 }
 
 LKV=sdp; LCV=sdp; LKV_POLICY=""; LCV_POLICY=""; SEED=0; CONDITION=nominal; OUT=""; DURATION=20.0
 DT=0.05; DECISION_DT=0.1; MODEL=point_mass; HUMAN_MODEL=ks; MODE=lockstep; SPEED=1.0; ONLY=all; START_DELAY=
-RECORD=1; RRD=1; RERUN=""; ARGS="$*"; INPUT=keyboard; JOY_PUBLISHER=1; SCENE=""; BACKGROUND=log; SAFE_DISTANCE=true
+RECORD=1; RRD=1; RERUN=""; COMPOSE=0; ARGS="$*"; INPUT=keyboard; JOY_PUBLISHER=1; SCENE=""; BACKGROUND=log; SAFE_DISTANCE=true
 while [ $# -gt 0 ]; do
   case "$1" in  # an option that takes a value must have one (not the next option)
     --lkv|--lcv|--lkv-policy|--lcv-policy|--seed|--condition|--out|--duration|--dt|--decision-dt|--vehicle-model|\
@@ -91,6 +94,7 @@ while [ $# -gt 0 ]; do
     --only) ONLY="$2"; shift 2 ;;
     --start-delay) START_DELAY="$2"; shift 2 ;;
     --no-record) RECORD=0; shift ;;
+    --compose) COMPOSE=1; shift ;;
     --input) INPUT="$2"; shift 2 ;;
     --no-joy-publisher) JOY_PUBLISHER=0; shift ;;
     --no-rrd) RRD=0; shift ;;
@@ -196,15 +200,15 @@ exe() {  # the command that runs executable $1
 
 NAMES=(); PIDS=(); OBSERVER_FAULTS=(); SCRIPT_FAULT=""
 export LCS_LAUNCHER_PID=$$  # every node started here ends when this script does, even on SIGKILL (PR_SET_PDEATHSIG)
-start() {  # start NAME EXE ARGS...
+start() {  # start NAME EXE ARGS...  (EXE may be followed by the executable's own arguments: "simulator idm")
   local name="$1" cmd
-  cmd="$(exe "$2")" || exit 2
+  read -ra cmd <<<"$2"
+  cmd[0]="$(exe "${cmd[0]}")" || exit 2
   shift 2
-  # shellcheck disable=SC2086
   if [ "${STDIO:-}" = tty ]; then
-    $cmd --ros-args --log-level "${LOG_LEVEL:-warn}" --params-file "$PARAMS" -p use_sim_time:=true "$@" </dev/tty >/dev/tty 2>"$OUT/logs/$name.log" &
+    "${cmd[@]}" --ros-args --log-level "${LOG_LEVEL:-warn}" --params-file "$PARAMS" -p use_sim_time:=true "$@" </dev/tty >/dev/tty 2>"$OUT/logs/$name.log" &
   else
-    $cmd --ros-args --log-level "${LOG_LEVEL:-warn}" --params-file "$PARAMS" -p use_sim_time:=true "$@" >"$OUT/logs/$name.log" 2>&1 &
+    "${cmd[@]}" --ros-args --log-level "${LOG_LEVEL:-warn}" --params-file "$PARAMS" -p use_sim_time:=true "$@" >"$OUT/logs/$name.log" 2>&1 &
   fi
   NAMES+=("$name"); PIDS+=("$!")
 }
@@ -346,8 +350,18 @@ for role in lkv lcv; do
   [ "$kind" = human ] && vmodel=$HUMAN_MODEL
   watchdog=0.0  # the clock does not wait for a person's commands: a late one, the vehicle drives itself safely
   [ "$kind" = human ] && watchdog=0.5
-  start "$role-vehicle_dynamics" vehicle_dynamics -r "__ns:=/$role" "${COMMON[@]}" -p "vehicle_model:=$vmodel" \
-    -p "cmd_timeout_s:=$watchdog" -p "first_clock_file:=$OUT/logs/.clock_seen"
+  vargs=(-r "__ns:=/$role" "${COMMON[@]}" -p "vehicle_model:=$vmodel" -p "cmd_timeout_s:=$watchdog"
+    -p "first_clock_file:=$OUT/logs/.clock_seen")
+  if [ $COMPOSE = 1 ] && [ "$kind" != human ]; then  # one process, both nodes: each reads its own parameters
+    mapfile -t dargs < <(driver_args "$role" "$kind" "$policy")
+    if [[ "$kind" == *:* ]]; then
+      start "$role-simulator" "simulator peer" "${vargs[@]}" "${dargs[@]}" -p "model:=$kind"
+    else
+      start "$role-simulator" "simulator $kind" "${vargs[@]}" "${dargs[@]}"
+    fi
+    continue
+  fi
+  start "$role-vehicle_dynamics" vehicle_dynamics "${vargs[@]}"
   if [ "$kind" = human ]; then
     if [ "$INPUT" = keyboard ]; then  # on this terminal; its log (stderr) goes to the log file
       STDIO=tty start "$role-teleop_keyboard" teleop_keyboard -r "__ns:=/$role" "${COMMON[@]}"

@@ -15,6 +15,7 @@ EXECUTABLES = {
     "idm_driver": "drivers:idm_main",
     "gt_driver": "drivers:gt_main",
     "peer_driver": "drivers:peer_main",
+    "simulator": "simulator",
     "scenario_supervisor": "scenario_supervisor",
     "mcap_recorder": "mcap_recorder",
     "bag_player": "bag_player",

@@ -17,7 +17,7 @@ import sys
 import threading
 import time
 import traceback
-from typing import Any, Callable, Collection, NoReturn
+from typing import Any, Callable, Collection, NoReturn, Sequence
 
 import rclpy
 from builtin_interfaces.msg import Time
@@ -490,11 +490,20 @@ def end_process(code: int) -> NoReturn:
     os._exit(code)
 
 
-def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_making: bool = True,
+def _exit_code(nodes: Sequence[Node]) -> int | None:
+    """The process's code once every node has one (set ``exit_code``): the first that is not 0, else 0."""
+    codes = [getattr(n, "exit_code", None) for n in nodes]
+    if any(c is None for c in codes):
+        return None
+    return next((c for c in codes if c), 0)
+
+
+def run(make: Callable[[], Node | tuple[Node, ...]], argv: list[str] | None = None, stop_while_making: bool = True,
         before_joining: Callable[[], None] | None = None) -> NoReturn:
     """rclpy main: spin until Ctrl-C, SIGTERM, SIGHUP or the node asks to stop; then end the process with the
     node's exit code.  A node started by run_scenario.sh (``LCS_LAUNCHER_PID``) gets SIGTERM when the script dies,
-    however it died.
+    however it died.  ``make`` may make several nodes (a tuple: the ``simulator``'s vehicle and driver), spun by
+    one executor until each has asked to stop; the process's code is then the first of theirs that is not 0.
 
     It is a process's main, not a call to embed: it does not return.  Once the node stops spinning the process
     ends within ``TEARDOWN_S`` whatever the middleware does; with the node's code, or 1 for a node that did not get
@@ -539,22 +548,25 @@ def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_maki
     if os.environ.get("LCS_LAUNCHER_PID", "").isdigit():  # started by run_scenario.sh: end with it, killed or not
         die_with_parent(signal.SIGTERM, int(os.environ["LCS_LAUNCHER_PID"]))
     code = 0
-    node = ex = None
+    nodes: tuple[Node, ...] = ()
+    ex = None
     crashed = False
     try:
         try:
             if before_joining is not None:
                 before_joining()
             _await_domain_check(stop)
-            node = None if stop else make()
+            made = None if stop else make()
+            nodes = () if made is None else made if isinstance(made, tuple) else (made,)
         finally:
             making[0] = False
-        if node is not None:
+        if nodes:
             ex = executor()
-            ex.add_node(node)
-            while not stop and rclpy.ok() and getattr(node, "exit_code", None) is None:
+            for node in nodes:
+                ex.add_node(node)
+            while not stop and rclpy.ok() and _exit_code(nodes) is None:
                 ex.spin_once(timeout_sec=0.1)
-            code = getattr(node, "exit_code", None) or 0
+            code = _exit_code(nodes) or 0
             linger = time.monotonic() + 0.3  # let the last messages (the final status) reach their readers
             while not stop and rclpy.ok() and time.monotonic() < linger:
                 ex.spin_once(timeout_sec=0.05)
@@ -562,24 +574,25 @@ def run(make: Callable[[], Node], argv: list[str] | None = None, stop_while_maki
         print(f"error: {exc}", file=sys.stderr)
         code = EXIT_CODES["error"]
     except (ExternalShutdownException, _StoppedWhileMaking):
-        code = getattr(node, "exit_code", None) or 0
+        code = next((c for n in nodes if (c := getattr(n, "exit_code", None))), 0)
     except Exception:  # a crash: its traceback, then the exit below
         traceback.print_exc()
         crashed = True
     finally:
-        destroyed = node is None
+        destroyed = not nodes
         exit_within(TEARDOWN_S, lambda: 1 if crashed or not (destroyed or stop_while_making) else code)
         faulthandler.dump_traceback_later(TEARDOWN_S + HUNG_S, exit=True)
-        if ex is not None:  # the executor lets go of the node before it is destroyed (Jazzy's order)
+        if ex is not None:  # the executor lets go of the nodes before they are destroyed (Jazzy's order)
             try:
-                ex.remove_node(node)
+                for node in nodes:
+                    ex.remove_node(node)
                 ex.shutdown()
-            except Exception:  # noqa: BLE001  (an executor that failed mid-spin: the node is destroyed all the same)
+            except Exception:  # noqa: BLE001  (an executor that failed mid-spin: the nodes are destroyed all the same)
                 traceback.print_exc()
-        if node is not None:
+        for node in nodes:
             node.destroy_node()  # it may still find a fault (a recorder whose disk is full as it closes the bag)
-            code = getattr(node, "exit_code", None) or code
-            destroyed = True
+        code = next((c for n in nodes if (c := getattr(n, "exit_code", None))), code)
+        destroyed = True
         if rclpy.ok():
             rclpy.try_shutdown()
     end_process(1 if crashed else code)  # a crash: exit 1, as for any uncaught exception
