@@ -175,13 +175,13 @@ def bench_evaluation(lines: list[str]) -> None:
 
 
 
-def _pingpong(env: dict[str, str]) -> dict:
+def _pingpong(env: dict[str, str], echoes_n: int = 5) -> dict:
     import signal
 
     echoes = [subprocess.Popen([sys.executable, "-m", "benchmarks.pingpong", "echo", str(i)], cwd=ROOT, env=env)
-              for i in range(5)]
+              for i in range(echoes_n)]
     try:
-        out = subprocess.run([sys.executable, "-m", "benchmarks.pingpong", "clock", "5", "2000"], cwd=ROOT, env=env,
+        out = subprocess.run([sys.executable, "-m", "benchmarks.pingpong", "clock", str(echoes_n), "2000"], cwd=ROOT, env=env,
                              capture_output=True, text=True, timeout=300).stdout
         return json.loads(out.strip().splitlines()[-1])
     finally:
@@ -206,7 +206,9 @@ def _scenario(env: dict[str, str], seed: int, extra: list[str]) -> dict:
 
 def bench_ros(lines: list[str], rounds: int = 3) -> None:
     """Lockstep steps/s of the full node graph (a 20 s scenario) without and with the recorder, against a bare DDS
-    ping-pong of the same process layout (1 clock, 5 repliers), each measured ``rounds`` times, interleaved: each
+    ping-pong of the same process layout (1 clock, 5 repliers), and the graph with ``--compose`` (each vehicle and
+    its driver one process) against the ping-pong of its layout (1 clock, 3 repliers), each measured ``rounds``
+    times, interleaved: each
     round's ratios are of figures measured minutes apart at most (this machine's speed varies several-fold over
     an hour).  The clock's statistics say where a step's time goes: the mean wall time from its tick to each
     participant's answer."""
@@ -218,20 +220,27 @@ def bench_ros(lines: list[str], rounds: int = 3) -> None:
         ping = _pingpong(env)
         bare = _scenario(env, seed, ["--no-record"])
         rec = _scenario(env, seed, ["--no-rrd"])
-        rows.append((ping, bare, rec))
+        ping3 = _pingpong(env, 3)  # --compose's layout: the clock, the supervisor and two simulators
+        composed = _scenario(env, seed, ["--no-record", "--compose"])
+        rows.append((ping, bare, rec, ping3, composed))
     lines += ["## Networked simulator (lockstep over DDS, all processes on this machine)", "",
               f"{rounds} rounds, each measuring the ping-pong, the graph without and the graph with the recorder one "
               "after the other.", "",
               "| round | ping-pong ticks/s (baseline) | full graph, no recorder: steps/s (ratio to ping-pong) | "
-              "with mcap_recorder: steps/s (ratio to ping-pong; to no recorder) | recorded messages/s |",
-              "|---|---|---|---|---|"]
-    for i, (ping, bare, rec) in enumerate(rows, 1):
+              "with mcap_recorder: steps/s (ratio to ping-pong; to no recorder) | recorded messages/s | "
+              "ping-pong of 1 + 3 processes, ticks/s | --compose, no recorder: steps/s (ratio to that ping-pong; "
+              "to the 1 + 5 one; to the graph without --compose) |",
+              "|---|---|---|---|---|---|---|"]
+    for i, (ping, bare, rec, ping3, composed) in enumerate(rows, 1):
         lines.append(f"| {i} | {ping['ticks_per_s']:.0f} | {bare['steps_per_s']:.0f} ({bare['steps_per_s'] / ping['ticks_per_s']:.2f}) | "
                      f"{rec['steps_per_s']:.0f} ({rec['steps_per_s'] / ping['ticks_per_s']:.2f}; "
-                     f"{rec['steps_per_s'] / bare['steps_per_s']:.2f}) | {rec['messages'] / rec['wall_s']:.0f} |")
+                     f"{rec['steps_per_s'] / bare['steps_per_s']:.2f}) | {rec['messages'] / rec['wall_s']:.0f} | "
+                     f"{ping3['ticks_per_s']:.0f} | {composed['steps_per_s']:.0f} "
+                     f"({composed['steps_per_s'] / ping3['ticks_per_s']:.2f}; {composed['steps_per_s'] / ping['ticks_per_s']:.2f}; "
+                     f"{composed['steps_per_s'] / bare['steps_per_s']:.2f}) |")
     lines += ["", "Where a step's time goes (no recorder, mean wall ms from the tick to each answer, per round): "
               + "; ".join(", ".join(f"{t} {ms:.2f}" for t, ms in bare.get("answer_ms", {}).items())
-                          + f" (step {1e3 / bare['steps_per_s']:.2f})" for _, bare, _ in rows), ""]
+                          + f" (step {1e3 / bare['steps_per_s']:.2f})" for _, bare, *_ in rows), ""]
     print("\n".join(lines[-(rounds + 4):]), flush=True)
 
 
