@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Start one lane-change scenario of the networked simulator, every node its own process, record it, wait
-# for the run to end, stop every process started here, and exit with the run's status:
+# Start one lane-change scenario of the networked simulator, every node its own process (--compose: each vehicle's
+# dynamics and driver one), record it, wait for the run to end, stop every process started here, exit with its status:
 #   0 lane change completed, 10 collision, 11 time limit, 12 a vehicle left the road (off_road),
 #   20 a fault: a participant was killed, crashed or stopped answering (summary.json names the node),
 #   21 the run ended, but an observer (mcap_recorder, rerun_bridge) failed: the bag or live view stops there,
