@@ -224,8 +224,8 @@ def bench_ros(lines: list[str], rounds: int = 3) -> None:
         composed = _scenario(env, seed, ["--no-record", "--compose"])
         rows.append((ping, bare, rec, ping3, composed))
     lines += ["## Networked simulator (lockstep over DDS, all processes on this machine)", "",
-              f"{rounds} rounds, each measuring the ping-pong, the graph without and the graph with the recorder one "
-              "after the other.", "",
+              f"{rounds} rounds, each measuring the ping-pong, the graph without and the graph with the recorder, the "
+              "ping-pong of 1 + 3 processes and the graph with --compose, one after the other.", "",
               "| round | ping-pong ticks/s (baseline) | full graph, no recorder: steps/s (ratio to ping-pong) | "
               "with mcap_recorder: steps/s (ratio to ping-pong; to no recorder) | recorded messages/s | "
               "ping-pong of 1 + 3 processes, ticks/s | --compose, no recorder: steps/s (ratio to that ping-pong; "
