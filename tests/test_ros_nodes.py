@@ -76,10 +76,9 @@ def test_networked_run_matches_the_core_step_for_step(tmp_path, lkv, lcv, seed, 
     ticks = np.unique(rec.clock)
     assert np.all(np.diff(ticks) == 50_000_000) and len(ticks) >= direct["steps"] - 1
     assert_odometry_is_the_trace(rec.odom, direct)
-    logs = {f.name for f in (tmp_path / "run" / "logs").glob("*.log")}
-    per_role = {f"{r}-simulator.log" for r in ("lkv", "lcv")} if compose else \
-        {f"{r}-vehicle_dynamics.log" for r in ("lkv", "lcv")}
-    assert per_role <= logs and not ({"lkv-simulator.log", "lkv-vehicle_dynamics.log"} - per_role) & logs, logs
+    logs = {f.name for f in (tmp_path / "run" / "logs").glob("*.log")}  # one log per process
+    ran, not_ran = ("simulator", "vehicle_dynamics") if compose else ("vehicle_dynamics", "simulator")
+    assert all(f"{r}-{ran}.log" in logs and f"{r}-{not_ran}.log" not in logs for r in ("lkv", "lcv")), logs
     assert not node_processes()
 
 
