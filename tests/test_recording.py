@@ -94,6 +94,10 @@ def test_two_independent_readers_agree_with_the_run(recorded):
         truth = {round(ts / DT_NS): m for tp, ts, m, _ in msgs if tp == f"/{other}/odom"}
         k = max(k for k in per if k in truth)
         assert per[k].pose.pose.position.x == truth[k].pose.pose.position.x and max(per[k].pose.covariance) == 0.0
+    # the supervisor's markers (both vehicles and the road's three lines) every fifth step and at the last one
+    marked = {round(ts / DT_NS): m for tp, ts, m, _ in msgs if tp == "/run/markers"}
+    assert set(marked) == set(range(0, n, 5)) | {n - 1}, sorted(marked)
+    assert all(len(m.markers) == 5 for m in marked.values())
     # log time is simulation time: each odometry is logged at its own stamp
     for tp, ts, m, _ in msgs:
         if tp.endswith("/odom"):
@@ -187,6 +191,15 @@ def test_a_stamp_read_off_the_cdr_bytes_is_the_messages():
         assert leading_time_ns(big) == want
     assert leading_time_ns(b"\x00\x01\x00\x00\x01") is None
     assert header_stamp_ns("std_msgs/msg/String", serialize_message(String(data="x"))) is None
+    # a MarkerArray (no header of its own) is stamped by its first marker; an empty one not at all
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    first, second = Marker(), Marker()
+    first.header.stamp, second.header.stamp = Time(sec=7, nanosec=50_000_000), Time(sec=9)
+    first.header.frame_id = "map"
+    assert header_stamp_ns("visualization_msgs/msg/MarkerArray",
+                           serialize_message(MarkerArray(markers=[first, second]))) == 7_050_000_000
+    assert header_stamp_ns("visualization_msgs/msg/MarkerArray", serialize_message(MarkerArray())) is None
 
 
 def test_an_odometry_read_off_its_cdr_bytes_is_the_deserialised_one():

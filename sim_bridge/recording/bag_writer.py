@@ -30,7 +30,7 @@ import yaml
 from policy_tools.data.bag import MAGIC, BagContents, read_bag, typestore
 from policy_tools.data.tracks import DataError
 
-from .cdr import leading_time_ns
+from .cdr import first_element_time_ns, leading_time_ns
 
 if TYPE_CHECKING:
     from mcap.writer import Writer
@@ -425,15 +425,28 @@ def reindex(folder: str | Path) -> BagContents:
 
 
 @lru_cache(maxsize=None)
-def _stamped(msgtype: str) -> bool:
-    """True when the message starts with a std_msgs/Header or a builtin_interfaces/Time (e.g. /clock)."""
+def _stamp_kind(msgtype: str) -> str:
+    """'leading' for a message that starts with a std_msgs/Header or a builtin_interfaces/Time (e.g. /clock),
+    'first element' for one that starts with a sequence of such messages (a visualization_msgs/MarkerArray), ''."""
+    from rosbags.interfaces import Nodetype
+
     _register(msgtype)
     fields = typestore().fielddefs[msgtype][1]
-    return bool(fields) and fields[0][1][1] in ("std_msgs/msg/Header", "builtin_interfaces/msg/Time")
+    if not fields:
+        return ""
+    kind, detail = fields[0][1]
+    if detail in ("std_msgs/msg/Header", "builtin_interfaces/msg/Time"):
+        return "leading"
+    if kind == Nodetype.SEQUENCE and detail[0][0] == Nodetype.NAME and _stamp_kind(detail[0][1]) == "leading":
+        return "first element"
+    return ""
 
 
 def header_stamp_ns(msgtype: str, data: bytes) -> int | None:
-    """The header stamp (or leading time) of a CDR message in ns, read without deserialising it;
-    None when the type has none.  A zero stamp is t = 0 of the simulation, not "unset": the nodes of
-    this simulator stamp every message with its step's time."""
-    return leading_time_ns(data) if _stamped(msgtype) else None
+    """The header stamp (or leading time) of a CDR message in ns, read without deserialising it: a MarkerArray's
+    is its first marker's; None when the type has none (or an empty MarkerArray).  A zero stamp is t = 0 of the
+    simulation, not "unset": the nodes of this simulator stamp every message with its step's time."""
+    kind = _stamp_kind(msgtype)
+    if kind == "leading":
+        return leading_time_ns(data)
+    return first_element_time_ns(data) if kind else None

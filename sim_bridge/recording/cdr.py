@@ -26,6 +26,16 @@ def leading_time_ns(data: bytes) -> int | None:
     return sec * 1_000_000_000 + nsec
 
 
+def first_element_time_ns(data: bytes) -> int | None:
+    """The time the first element of a message's leading sequence starts with (a visualization_msgs/MarkerArray's
+    first marker's stamp) in ns: after the encapsulation header and the sequence's length (uint32).  None for an
+    empty sequence or ``data`` too short."""
+    if len(data) < 16 or struct.unpack_from(_order(data) + "I", data, 4)[0] == 0:
+        return None
+    sec, nsec = struct.unpack_from(_order(data) + "iI", data, 8)
+    return sec * 1_000_000_000 + nsec
+
+
 class OdometryView(NamedTuple):
     """What the simulator reads of a nav_msgs/Odometry: its stamp, child frame, planar pose and body-frame velocity."""
 

@@ -3,7 +3,8 @@
 Topics are discovered as they appear (``include`` / ``exclude`` regular expressions), each subscribed
 with a QoS compatible with its publishers (reliable and transient-local where every publisher offers
 it), messages stored as received (CDR, not deserialised).  Log time is simulation time: the message's
-header stamp (or ``/clock``'s time) where it has one, else the time of the latest ``/clock`` received.
+header stamp (or ``/clock``'s time; a MarkerArray's first marker's) where it has one, else the time of the latest
+``/clock`` received.
 One reader per topic: the run's end and a stopped clock are read off the recorded /run/status,
 /sim_clock/status and /clock (subscribed even where ``include`` leaves them out), and the node keeps
 no clock of its own (``use_sim_time`` is off whatever the launcher says): each reader more is a delivery

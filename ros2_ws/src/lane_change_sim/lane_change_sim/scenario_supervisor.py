@@ -204,12 +204,15 @@ class ScenarioSupervisor(Node):
             else:  # the scene's judge decides; Trace keeps the states for the summary
                 self.trace.record(k * self.cfg.dt, s["lkv"], s["lcv"], self.cmds["lkv"], self.cmds["lcv"])
                 reason = self.trace.end_reason = self._judge_scene(k, s)
-            if k % 5 == 0 or reason:
-                self.marker_pub.publish(self._markers(s, k))
-            if reason:
+            markers = (k % 5 == 0 or reason) and self.marker_pub.get_subscription_count() > 0
+            if reason:  # the last markers before the end, on which the observers stop
+                if markers:
+                    self.marker_pub.publish(self._markers(s, k))
                 self._finish(reason, k)
-            else:
+            else:  # the status first: the clock waits for it, nothing waits for the markers (0.25 ms to build and send)
                 self._status(k)
+                if markers:
+                    self.marker_pub.publish(self._markers(s, k))
             self.k += 1
 
     def _judge_scene(self, k: int, s: dict) -> str | None:
