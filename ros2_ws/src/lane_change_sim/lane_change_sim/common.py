@@ -490,12 +490,14 @@ def end_process(code: int) -> NoReturn:
     os._exit(code)
 
 
-def _exit_code(nodes: Sequence[Node]) -> int | None:
-    """The process's code once every node has one (set ``exit_code``): the first that is not 0, else 0."""
-    codes = [getattr(n, "exit_code", None) for n in nodes]
-    if any(c is None for c in codes):
-        return None
-    return next((c for c in codes if c), 0)
+def _ended(nodes: Sequence[Node]) -> bool:
+    """Every node has asked to stop (set its ``exit_code``)."""
+    return all(getattr(n, "exit_code", None) is not None for n in nodes)
+
+
+def _first_code(nodes: Sequence[Node], default: int = 0) -> int:
+    """The process's code: the first node's ``exit_code`` that is set and not 0, else ``default``."""
+    return next((c for n in nodes if (c := getattr(n, "exit_code", None))), default)
 
 
 def run(make: Callable[[], Node | tuple[Node, ...]], argv: list[str] | None = None, stop_while_making: bool = True,
@@ -564,9 +566,9 @@ def run(make: Callable[[], Node | tuple[Node, ...]], argv: list[str] | None = No
             ex = executor()
             for node in nodes:
                 ex.add_node(node)
-            while not stop and rclpy.ok() and _exit_code(nodes) is None:
+            while not stop and rclpy.ok() and not _ended(nodes):
                 ex.spin_once(timeout_sec=0.1)
-            code = _exit_code(nodes) or 0
+            code = _first_code(nodes)
             linger = time.monotonic() + 0.3  # let the last messages (the final status) reach their readers
             while not stop and rclpy.ok() and time.monotonic() < linger:
                 ex.spin_once(timeout_sec=0.05)
@@ -574,7 +576,7 @@ def run(make: Callable[[], Node | tuple[Node, ...]], argv: list[str] | None = No
         print(f"error: {exc}", file=sys.stderr)
         code = EXIT_CODES["error"]
     except (ExternalShutdownException, _StoppedWhileMaking):
-        code = next((c for n in nodes if (c := getattr(n, "exit_code", None))), 0)
+        code = _first_code(nodes)
     except Exception:  # a crash: its traceback, then the exit below
         traceback.print_exc()
         crashed = True
@@ -591,7 +593,7 @@ def run(make: Callable[[], Node | tuple[Node, ...]], argv: list[str] | None = No
                 traceback.print_exc()
         for node in nodes:
             node.destroy_node()  # it may still find a fault (a recorder whose disk is full as it closes the bag)
-        code = next((c for n in nodes if (c := getattr(n, "exit_code", None))), code)
+        code = _first_code(nodes, code)
         destroyed = True
         if rclpy.ok():
             rclpy.try_shutdown()
