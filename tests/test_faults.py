@@ -54,8 +54,10 @@ KINDS = {
     "teleop_joystick": ("human", "/lcv/teleop_joystick"),
     "simulator": ("composed", "/lkv/simulator"),  # --compose: the LKV's dynamics and driver in one process
 }
-#: the node a stopped process is named by, where not its own name: the clock names the node whose answer it misses
-STOPPED_NAMED = {"simulator": "/lkv/vehicle_dynamics"}
+#: the nodes a stopped process may be named by, where not its own name: the clock names the node whose answer it
+#: misses, which in a composed process depends on where the stop lands (before the step's odometry or between it and
+#: the driver's command: both seen in fault matrices)
+STOPPED_NAMED = {"simulator": ("/lkv/vehicle_dynamics", "/lkv/sdp_driver")}
 FAULTS = ("SIGKILL", "SIGSTOP 10 s", "crash at start")
 OBSERVERS = ("mcap_recorder", "rerun_bridge")
 
@@ -227,8 +229,8 @@ def test_fault(matrix, kind, fault):
         assert any(e["state"] == "driving" and "back" in e["reason"] for e in events), events
     else:
         assert r.rc == 20, where
-        named = STOPPED_NAMED.get(kind, ros_name) if fault == "SIGSTOP 10 s" else ros_name
-        assert r.summary["end_reason"] == "fault" and r.summary["node"] == named, where
+        named = STOPPED_NAMED.get(kind, (ros_name,)) if fault == "SIGSTOP 10 s" else (ros_name,)
+        assert r.summary["end_reason"] == "fault" and r.summary["node"] in named, where
         expected = {"SIGKILL": "killed by signal 9", "crash at start": "crashed",
                     "SIGSTOP 10 s": "stopped answering" if kind != "sim_clock" else "no /clock"}[fault]
         assert expected in r.summary["fault"], where

@@ -101,6 +101,7 @@ class ScenarioSupervisor(Node):
         self.accels: dict[str, dict[int, tuple[float, float]]] = {r: {} for r in ROLES}
         self.cmds: dict[str, Command] = {r: Command(0.0) for r in ROLES}
         self.k = 0
+        self.shown: tuple[int, dict] | None = None  # the latest step with markers, and its states (a repeat repeats them)
         self.exit_code = None
         self.status_pub = self.create_publisher(DiagnosticArray, "/run/status", RELIABLE)
         self.marker_pub = self.create_publisher(MarkerArray, "/run/markers", RELIABLE)
@@ -188,7 +189,9 @@ class ScenarioSupervisor(Node):
             return
         k = step_at(m.stamp_ns, self.dt_ns)
         if k < self.k and self.trace.t:
-            self._status(k)  # a repeated step: repeat the answer
+            self._status(k)  # a repeated step: repeat the answer, and its markers (for an observer that joined late)
+            if self.shown is not None and self.shown[0] == k and self.marker_pub.get_subscription_count() > 0:
+                self.marker_pub.publish(self._markers(self.shown[1], k))
             return
         self.states[role][k] = m
         self._advance()
@@ -204,7 +207,8 @@ class ScenarioSupervisor(Node):
             else:  # the scene's judge decides; Trace keeps the states for the summary
                 self.trace.record(k * self.cfg.dt, s["lkv"], s["lcv"], self.cmds["lkv"], self.cmds["lcv"])
                 reason = self.trace.end_reason = self._judge_scene(k, s)
-            markers = (k % 5 == 0 or reason) and self.marker_pub.get_subscription_count() > 0
+            self.shown = (k, s) if k % 5 == 0 or reason else None
+            markers = self.shown is not None and self.marker_pub.get_subscription_count() > 0
             if reason:  # the last markers before the end, on which the observers stop
                 if markers:
                     self.marker_pub.publish(self._markers(s, k))
