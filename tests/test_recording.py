@@ -409,6 +409,57 @@ def test_replay_gives_the_recorded_stamps_and_metrics(recorded, tmp_path):
     assert ticks.max() == max(m.log_time for m in read_bag(recorded, {"/lkv/odom"}))
 
 
+
+def test_a_repeated_step_repeats_its_markers_for_a_reader_that_came_late(recorded):
+    """The supervisor sends a step's markers once, on its last answer, and none while nothing reads them; a
+    MarkerArray reader matched after that (a recorder discovered during step 0's hold) gets step 0's once the
+    clock repeats the step.  (A CI run's bag lacked them.)  Driven by the recorded run's own step 0."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import AccelStamped
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+    from visualization_msgs.msg import MarkerArray
+
+    from policy_tools.data.bag import read_bag
+
+    inputs = {"/lkv/odom": Odometry, "/lcv/odom": Odometry, "/lkv/accel": AccelStamped, "/lcv/accel": AccelStamped}
+    step0 = {m.topic: m.data for m in read_bag(recorded, set(inputs) | {"/clock"}) if m.log_time == 0}
+    env = ros_env()
+    sup = subprocess.Popen([str(Path(sys.executable).parent / "scenario_supervisor"), "--ros-args", "-p", "seed:=1",
+                            "-p", "lkv_model:=sdp", "-p", "lcv_model:=sdp"], env=env,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+    with _stand_in_run(env, sup, "scenario_supervisor") as (node, ex, _):
+        clock = node.create_publisher(Clock, "/clock", qos)
+        pubs = {t: node.create_publisher(cls, t, qos) for t, cls in inputs.items()}
+        statuses, markers = [], []
+        node.create_subscription(DiagnosticArray, "/run/status", statuses.append, qos)
+
+        def spin_until(done, what: str, repeat: bool = False, timeout: float = 20.0) -> None:
+            last = time.monotonic()
+            end = last + timeout
+            while not done():
+                assert time.monotonic() < end and sup.poll() is None, f"no {what} (supervisor's exit: {sup.poll()})"
+                if repeat and time.monotonic() - last > 0.2:  # a repeat of step 0 and the vehicles' answers
+                    last = time.monotonic()
+                    clock.publish(step0["/clock"])
+                    for t in ("/lkv/odom", "/lcv/odom"):
+                        pubs[t].publish(step0[t])
+                ex.spin_once(timeout_sec=0.05)
+
+        spin_until(lambda: all(p.get_subscription_count() for p in pubs.values())
+                   and node.count_publishers("/run/status") > 0, "the supervisor's readers of its inputs")
+        clock.publish(step0["/clock"])
+        for t, p in pubs.items():
+            p.publish(step0[t])
+        spin_until(lambda: statuses, "step 0's status", repeat=True)
+        node.create_subscription(MarkerArray, "/run/markers", markers.append, qos)  # the late reader
+        spin_until(lambda: markers, "step 0's markers after its repeat", repeat=True)
+    assert {(m.header.stamp.sec, m.header.stamp.nanosec) for m in markers[0].markers} == {(0, 0)}
+    assert len(markers[0].markers) == 5
+
+
 def _rrd_positions(rrd: Path) -> dict[str, list]:
     from rerun.chunk import RrdReader
 
