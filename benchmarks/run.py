@@ -13,6 +13,7 @@ measured in the same run (no timing is asserted anywhere).
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -292,9 +293,11 @@ def bench_bag_writer(lines: list[str]) -> None:
 
 def bench_calibration(lines: list[str]) -> None:
     """A calibration of the LCV weights on the real interactions (2 candidates x 5 folds = 10 solves, none
-    cached): wall time with 1 and with 2 solver processes."""
+    cached): wall time with 1 and with 2 solver processes, each solve cold (the baseline: the code before warm
+    starts) and as `solve_many` does it (the first solve cold, the others from its solution)."""
     import argparse
     import tempfile
+    from unittest import mock
 
     from sim_bridge.evaluation.calibration import calibrate
     from lane_change_cli.evaluation import _human_data
@@ -304,16 +307,20 @@ def bench_calibration(lines: list[str]) -> None:
     cases, per, fold, shipped = _human_data(a)
     tpms = fold_tpms(per, fold, shipped)
     lines += ["## Calibration (LCV weights, real interactions, 2 candidates x 5 folds, nothing cached)", "",
-              "| solver processes | solves | wall s | solves per minute | ratio to 1 process |", "|---|---|---|---|---|"]
+              "| solver processes | starts | solves | wall s | solves per minute | ratio to 1 process, cold |",
+              "|---|---|---|---|---|---|"]
     base = None
     for workers in (1, 2):
-        with tempfile.TemporaryDirectory() as cache:
-            os.environ["LANE_CHANGE_CACHE"] = cache
-            r = calibrate(cases, fold, "lcv", tpms, [1.0, 0.25], [0.05], workers, progress=False)
-        base = base or r["wall_s"]
-        lines.append(f"| {workers} | {r['solves']} | {r['wall_s']:.0f} | {60 * r['solves'] / r['wall_s']:.1f} | "
-                     f"{base / r['wall_s']:.2f} |")
-        print(lines[-1], flush=True)
+        for starts in ("cold", "warm"):
+            with tempfile.TemporaryDirectory() as cache, contextlib.ExitStack() as stack:
+                os.environ["LANE_CHANGE_CACHE"] = cache
+                if starts == "cold":  # every solve from scratch, as before warm starts
+                    stack.enter_context(mock.patch("policy_tools.zoo._starts", lambda jobs, paths, todo: (todo, {})))
+                r = calibrate(cases, fold, "lcv", tpms, [1.0, 0.25], [0.05], workers, progress=False)
+            base = base or r["wall_s"]
+            lines.append(f"| {workers} | {starts} | {r['solves']} | {r['wall_s']:.0f} | "
+                         f"{60 * r['solves'] / r['wall_s']:.1f} | {base / r['wall_s']:.2f} |")
+            print(lines[-1], flush=True)
     lines.append("")
 
 

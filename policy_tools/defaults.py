@@ -174,13 +174,16 @@ def check_defaults(data: Path | None = None) -> list[str]:
 
 
 def solve_policy(cfg: MDPConfig, tpm: TPM, digest: str, tpm_sha256: str = "", tpm_name: str = "",
-                 progress: bool = True, on_iteration: OnIteration | None = None) -> Policy:
+                 progress: bool = True, on_iteration: OnIteration | None = None,
+                 start: tuple[np.ndarray, np.ndarray] | None = None) -> Policy:
     """Solve ``cfg`` against ``tpm``; the policy records the TPM's content hash (and file sha256 and name).
-    ``on_iteration`` gets every iteration's record as it ends (progress for a caller without a terminal bar)."""
+    ``on_iteration`` gets every iteration's record as it ends (progress for a caller without a terminal bar);
+    ``start`` is a solved neighbour's (action table, value) to start from (``solver.warm_start``)."""
     from .policy import Policy
-    from .solver import policy_iteration
+    from .solver import policy_iteration, warm_start
 
-    result = policy_iteration(cfg, tpm, progress=progress, on_iteration=on_iteration)
+    start = None if start is None else warm_start(cfg, *start)
+    result = policy_iteration(cfg, tpm, progress=progress, on_iteration=on_iteration, start=start)
     meta = {"tpm_sha256": tpm_sha256, "tpm_file": tpm_name, "tpm_digest": digest, "solver": result.report,
             "built_by": f"policy_tools {__version__}"}
     return Policy(cfg, result.policy, result.value, meta)

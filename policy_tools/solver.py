@@ -677,10 +677,29 @@ def initial_policy(cfg: MDPConfig) -> np.ndarray:
     return np.full(cfg.shape, a0, np.int32)
 
 
+def warm_start(cfg: MDPConfig, policy: np.ndarray, value: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A start for :func:`policy_iteration` from a solved neighbour (another weight set or TPM on the same grid
+    and actions): its action table and value function, checked against ``cfg``."""
+    if policy.shape != cfg.shape or value.shape != cfg.shape:
+        raise ValueError(f"warm start: action table {policy.shape} and value {value.shape} must both have the "
+                         f"grid's shape {cfg.shape}")
+    n = len(cfg.action_values)
+    if policy.size and not (0 <= int(policy.min()) and int(policy.max()) < n):
+        raise ValueError(f"warm start: action indices {int(policy.min())}..{int(policy.max())} outside the "
+                         f"{n} actions of {cfg.name or cfg.role}")
+    if not np.isfinite(value).all():
+        raise ValueError("warm start: the value function holds non-finite numbers")
+    return np.ascontiguousarray(policy, np.int32), np.ascontiguousarray(value, float)
+
+
 def policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool = True, max_iter: int | None = None,
-                     on_iteration: Callable[[dict[str, Any]], None] | None = None) -> SolveResult:
+                     on_iteration: Callable[[dict[str, Any]], None] | None = None,
+                     start: tuple[np.ndarray, np.ndarray] | None = None) -> SolveResult:
     """Solve the MDP; the report lists per-iteration policy changes, residuals and timings.  ``on_iteration``, if
-    given, gets each iteration's record as it ends (``max_iter`` and the elapsed ``wall_s`` added).
+    given, gets each iteration's record as it ends (``max_iter`` and the elapsed ``wall_s`` added).  ``start``
+    (from :func:`warm_start`): the first policy and the first evaluation's starting values, instead of 'no
+    acceleration' and g / (1 - gamma); policy iteration ends at the same optimum from any start (an exact tie,
+    within ``tie_tol``, may keep another of its equal actions), in fewer products from a near one.
 
     BLAS runs single-threaded meanwhile: BiCGSTAB's vector operations are tiny next to the compiled
     products, and OpenBLAS threads spinning after each call slowed the parallel kernels by half.
@@ -689,11 +708,12 @@ def policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool = True, max_iter: 
 
     check_memory(cfg, tpm)
     with threadpool_limits(limits=1, user_api="blas"):
-        return _policy_iteration(cfg, tpm, progress, max_iter, on_iteration)
+        return _policy_iteration(cfg, tpm, progress, max_iter, on_iteration, start)
 
 
 def _policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool, max_iter: int | None,
-                      on_iteration: Callable[[dict[str, Any]], None] | None) -> SolveResult:
+                      on_iteration: Callable[[dict[str, Any]], None] | None,
+                      start: tuple[np.ndarray, np.ndarray] | None) -> SolveResult:
     s = cfg.solver
     max_iter = int(max_iter or s.get("max_iter", 50))
     rtol = float(s.get("eval_rtol", 1e-8))
@@ -703,8 +723,8 @@ def _policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool, max_iter: int | 
     t0 = time.perf_counter()
     op = Operator(cfg, tpm)
     t_setup = time.perf_counter() - t0
-    pol = initial_policy(cfg)
-    J, n_ev, res = op.evaluate(pol, None, max(rtol, float(s.get("init_eval_rtol", 0.1))), eval_maxiter, residual=False)
+    pol, J0 = (initial_policy(cfg), None) if start is None else (start[0].copy(), start[1])
+    J, n_ev, res = op.evaluate(pol, J0, max(rtol, float(s.get("init_eval_rtol", 0.1))), eval_maxiter, residual=False)
     exact = False  # is J the value of pol to the full tolerance?
     # Action elimination: when J moves by dJ, every Q(s, a) moves by at most gamma times the largest
     # |dJ| over the nodes s can reach (op.local_max; weights and probabilities are >= 0 and sum to 1), so
@@ -758,6 +778,7 @@ def _policy_iteration(cfg: MDPConfig, tpm: TPM, progress: bool, max_iter: int | 
     bar.close()
     summary = {
         "method": "policy iteration (matrix-free BiCGSTAB evaluation)",
+        "start": "cold" if start is None else "warm",
         "converged": converged,
         "iterations": iterations,
         "n_states": cfg.n_states,

@@ -10,7 +10,7 @@ from conftest import small_config
 
 from policy_tools.grid import Axis
 from policy_tools.mdp import ConfigError, MDPConfig, next_state, safety_cost, stage_cost
-from policy_tools.solver import Operator, initial_policy, policy_iteration
+from policy_tools.solver import Operator, initial_policy, policy_iteration, warm_start
 from policy_tools.tpm import Samples, build
 
 
@@ -163,6 +163,30 @@ def test_fast_solver_matches_reference():
     assert np.allclose(r.value.ravel(), J_ref, rtol=1e-6)
     assert np.mean(r.policy.ravel() == pol_ref) > 0.999
 
+
+
+@pytest.mark.parametrize("role", ["lkv", "lcv"])
+def test_a_warm_start_from_a_neighbour_ends_at_the_cold_solves_optimum(role):
+    """Policy iteration started from another weight set's solution on the same grid ends where a cold solve
+    does: the same action in every state, the values within the evaluation's tolerance; a start that does not
+    fit the MDP is refused, saying why."""
+    cfg, tpm = _small_case(role, 3)
+    weights = dict(cfg.weights)
+    comfort = next(k for k in weights if "comf" in k)
+    other = MDPConfig.from_dict({**cfg.to_dict(), "weights": {**weights, comfort: 4 * weights[comfort]}})
+    neighbour = policy_iteration(other, tpm, progress=False)
+    cold = policy_iteration(cfg, tpm, progress=False)
+    assert not np.array_equal(neighbour.policy, cold.policy)  # the start is not the answer already
+    warm = policy_iteration(cfg, tpm, progress=False, start=warm_start(cfg, neighbour.policy, neighbour.value))
+    assert (cold.report["start"], warm.report["start"]) == ("cold", "warm") and warm.report["converged"]
+    assert np.array_equal(warm.policy, cold.policy)
+    assert np.allclose(warm.value, cold.value, rtol=1e-6)
+    with pytest.raises(ValueError, match=r"must both have the grid's shape"):
+        warm_start(cfg, neighbour.policy[:1], neighbour.value)
+    with pytest.raises(ValueError, match=rf"outside the {len(cfg.action_values)} actions"):
+        warm_start(cfg, neighbour.policy + len(cfg.action_values), neighbour.value)
+    with pytest.raises(ValueError, match="non-finite"):
+        warm_start(cfg, neighbour.policy, np.full(cfg.shape, np.nan))
 
 def _reference_case(role: str):
     """A small MDP with the reference implementation's transition matrices P_a and costs g(s, a)."""
