@@ -98,23 +98,32 @@ def solve_many(jobs: list[Job], folder: Path, scheduler: str | None = None, work
             todo.append(i)
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="solve", unit="policy", disable=not progress)
     if todo:
-        n = workers or (min(2, os.cpu_count() or 1) if scheduler is None else None)
-        threads = max(1, (os.cpu_count() or 1) // (n or os.cpu_count() or 1))
+        cpus = os.cpu_count() or 1
+        n = workers or (min(2, cpus) if scheduler is None else None)
         cold, warm = _starts(jobs, paths, todo)
-        with executor(scheduler, n if len(todo) > 1 or scheduler else 1, _init, (threads,), start="forkserver") as ex:
-            def solve(wave: list[int], starts: dict[int, tuple]) -> None:
-                if not wave:
-                    return
-                args = [(jobs[i].cfg, jobs[i].tpm, digests[id(jobs[i].tpm)],
-                         sha256_of(jobs[i].tpm_file) if jobs[i].tpm_file else "",
-                         jobs[i].tpm_file.name if jobs[i].tpm_file else "", starts.get(i)) for i in wave]
-                for i, pol in zip(wave, ex.map(_solve, args)):
-                    pol.save(paths[i])
-                    bar.update(1)
 
-            solve(cold, {})
+        def pool(size: int):  # locally no more workers than jobs, the cores shared among them
+            k = n if scheduler else max(1, min(n, size))
+            return executor(scheduler, k, _init, (max(1, cpus // (k or cpus)),), start="forkserver")
+
+        def solve(ex, wave: list[int], starts: dict[int, tuple]) -> None:
+            if not wave:
+                return
+            args = [(jobs[i].cfg, jobs[i].tpm, digests[id(jobs[i].tpm)],
+                     sha256_of(jobs[i].tpm_file) if jobs[i].tpm_file else "",
+                     jobs[i].tpm_file.name if jobs[i].tpm_file else "", starts.get(i)) for i in wave]
+            for i, pol in zip(wave, ex.map(_solve, args)):
+                pol.save(paths[i])
+                bar.update(1)
+
+        if scheduler is None and cold and warm and len(cold) < n:  # the first solves alone: every core for them
+            with pool(len(cold)) as ex:
+                solve(ex, cold, {})
+            cold = []
+        with pool(len(cold) + len(warm)) as ex:
+            solve(ex, cold, {})
             solutions = {paths[a]: _solution(paths[a]) for a in set(warm.values())}  # on file now
-            solve(list(warm), {i: solutions[paths[a]] for i, a in warm.items()})
+            solve(ex, list(warm), {i: solutions[paths[a]] for i, a in warm.items()})
     bar.close()
     return paths
 

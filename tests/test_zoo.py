@@ -43,3 +43,14 @@ def test_a_sweeps_solves_start_from_the_first_on_their_grid_and_equal_solves_of_
     assert solve_many(jobs, zoo, workers=1, progress=False) == paths
     again = Policy.load(paths[2])
     assert again.meta["solver"]["start"] == "warm" and np.array_equal(again.table, policies[2].table)
+
+
+def test_on_two_workers_the_first_solve_runs_alone_and_the_others_in_the_pool(tmp_path):
+    # one grid: its first solve alone (every core for it), then the two others on two worker processes, each
+    # sent the first one's solution
+    jobs = [_job("lkv", 1, alpha_comf=c) for c in (0.05, 0.2, 0.5)]
+    paths = solve_many(jobs, tmp_path / "zoo", workers=2, progress=False)
+    policies = [Policy.load(p) for p in paths]
+    assert [p.meta["solver"]["start"] for p in policies] == ["cold", "warm", "warm"]
+    for job, pol in zip(jobs[1:], policies[1:]):
+        assert np.array_equal(pol.table, policy_iteration(job.cfg, job.tpm, progress=False).policy)
