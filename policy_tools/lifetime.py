@@ -15,13 +15,18 @@ POOL_OWNER = "LCS_POOL_OWNER"
 
 
 def _alive(pid: int) -> bool:
+    """``pid`` runs: it exists and is not a zombie (a killed process its parent has not reaped yet)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
         return True
-    return True
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            return f.read().rsplit(b")", 1)[1].split()[0] != b"Z"
+    except (OSError, IndexError):
+        return True  # no /proc (not Linux): it exists
 
 
 def die_with_parent(sig: int = signal.SIGTERM, parent: int | None = None) -> None:

@@ -140,6 +140,25 @@ def test_a_killed_batch_command_takes_its_pool_with_it(tmp_path):
     assert not left, "processes of the killed sweep are still running"
 
 
+
+def test_a_killed_owner_not_yet_reaped_counts_as_gone():
+    """A pool's worker that starts after its batch command was killed ends itself (init_worker), even while the
+    command is a zombie its own parent has not reaped yet (a window a worker once stayed alive through)."""
+    from policy_tools.lifetime import _alive
+
+    p = subprocess.Popen(["sleep", "30"])
+    try:
+        assert _alive(p.pid)
+        os.kill(p.pid, signal.SIGKILL)
+        deadline = time.monotonic() + 10
+        while b") Z " not in Path(f"/proc/{p.pid}/stat").read_bytes() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert not _alive(p.pid)  # a zombie: killed, not reaped
+    finally:
+        p.kill()
+        p.wait()
+    assert not _alive(p.pid) and _alive(os.getpid())
+
 @pytest.fixture
 def small_disk(tmp_path):
     """A 16 MiB tmpfs (root only; skipped where it cannot be mounted), unmounted afterwards."""
