@@ -2,9 +2,9 @@
 
 Every policy file is named by the hash of its MDP settings and its TPM (``<name>-<key>.npz``), so a
 finished policy is never solved again and a killed sweep resumes where it stopped.  Solves run on the
-execution layer (:mod:`policy_tools.execution`): a task gets the MDP, the TPM and (but for the first job on
-its grid) that first job's solution to start from, and returns the solved policy, which this process writes
-(atomically), so workers on other machines need no shared folder.
+execution layer (:mod:`policy_tools.execution`): a task gets the MDP, the TPM and (warm starts, as a calibration
+asks, but for the first job on its grid) that first job's solution to start from, and returns the solved policy,
+which this process writes (atomically), so workers on other machines need no shared folder.
 
 A zoo folder holds ``index.json``: every policy with its role, weights, TPM hash and solve report.  A
 *selector* ``ZOO@key=value[,key=value]`` (e.g. ``zoo@alpha_agg=0.01``) names the one policy of a role
@@ -73,8 +73,9 @@ def _same_grid(cfg: MDPConfig) -> str:
 def _starts(jobs: list[Job], paths: list[Path], todo: list[int]) -> tuple[list[int], dict[int, int]]:
     """Which missing jobs are solved first, from scratch, and which start from another's solution: each job's
     *anchor* is the first job in the list on its grid (see :func:`_same_grid`); a job whose anchor is another
-    starts from that anchor's solution (0.60-0.72x the products of a cold solve, default grids, weights 0.5-2x
-    apart: measured).  Fixed by the list alone, so a sweep's policies do not depend on which worker ran what."""
+    starts from that anchor's solution (0.60-0.72x the products of a cold solve, default grids, comfort, safety or
+    lane-change weights 0.5-2x apart; but 1.2-1.3x for alpha_agg 0.01 and 0.02 from 0: measured).  Fixed by the
+    list alone, so the policies do not depend on which worker ran what."""
     first: dict[str, int] = {}
     anchor = {i: first.setdefault(_same_grid(jobs[i].cfg), i) for i in range(len(jobs))}
     cold = [i for i in todo if paths[anchor[i]] == paths[i]]
@@ -82,8 +83,10 @@ def _starts(jobs: list[Job], paths: list[Path], todo: list[int]) -> tuple[list[i
 
 
 def solve_many(jobs: list[Job], folder: Path, scheduler: str | None = None, workers: int | None = None,
-               progress: bool = True) -> list[Path]:
-    """The policy file of every job in ``folder``, solving the missing ones (in parallel)."""
+               progress: bool = True, warm: bool = False) -> list[Path]:
+    """The policy file of every job in ``folder``, solving the missing ones (in parallel).  ``warm``: the first
+    job of each grid is solved first, the others from its solution (see :func:`_starts`; a calibration's folds and
+    candidates gain, a sweep along the character weight does not, measured), else every solve starts cold."""
     from tqdm import tqdm
 
     from .defaults import tpm_digest
@@ -100,7 +103,7 @@ def solve_many(jobs: list[Job], folder: Path, scheduler: str | None = None, work
     if todo:
         cpus = os.cpu_count() or 1
         n = workers or (min(2, cpus) if scheduler is None else None)
-        cold, warm = _starts(jobs, paths, todo)
+        cold, warm_from = _starts(jobs, paths, todo) if warm else (todo, {})
 
         def pool(size: int):  # locally no more workers than jobs, the cores shared among them
             k = n if scheduler else max(1, min(n, size))
@@ -116,14 +119,14 @@ def solve_many(jobs: list[Job], folder: Path, scheduler: str | None = None, work
                 pol.save(paths[i])
                 bar.update(1)
 
-        if scheduler is None and cold and warm and len(cold) < n:  # the first solves alone: every core for them
+        if scheduler is None and cold and warm_from and len(cold) < n:  # the first solves alone: every core for them
             with pool(len(cold)) as ex:
                 solve(ex, cold, {})
             cold = []
-        with pool(len(cold) + len(warm)) as ex:
+        with pool(len(cold) + len(warm_from)) as ex:
             solve(ex, cold, {})
-            solutions = {paths[a]: _solution(paths[a]) for a in set(warm.values())}  # on file now
-            solve(ex, list(warm), {i: solutions[paths[a]] for i, a in warm.items()})
+            solutions = {paths[a]: _solution(paths[a]) for a in set(warm_from.values())}  # on file now
+            solve(ex, list(warm_from), {i: solutions[paths[a]] for i, a in warm_from.items()})
     bar.close()
     return paths
 

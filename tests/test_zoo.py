@@ -1,5 +1,5 @@
-"""A sweep's solves (policy_tools.zoo.solve_many): which start cold, which from a neighbour, and that either way
-every policy is the one a solve of its own finds."""
+"""Many solves (policy_tools.zoo.solve_many) with warm starts, as a calibration asks: which start cold, which from a
+neighbour, and that either way every policy is the one a solve of its own finds."""
 from __future__ import annotations
 
 import numpy as np
@@ -32,7 +32,7 @@ def test_a_sweeps_solves_start_from_the_first_on_their_grid_and_equal_solves_of_
                                                                       "v_int": [-4.0, 4.0, 9]}}), finer.tpm)
     jobs.append(finer)
     zoo = tmp_path / "zoo"
-    paths = solve_many(jobs, zoo, workers=1, progress=False)
+    paths = solve_many(jobs, zoo, workers=1, progress=False, warm=True)
     policies = [Policy.load(p) for p in paths]
     assert [p.meta["solver"]["start"] for p in policies] == ["cold", "warm", "warm", "cold", "cold"]
     for job, pol in zip(jobs, policies):
@@ -40,16 +40,21 @@ def test_a_sweeps_solves_start_from_the_first_on_their_grid_and_equal_solves_of_
         assert np.array_equal(pol.table, own.policy) and np.allclose(pol.value, own.value, rtol=1e-6)
     # resumed with the anchor on file and a warm one missing: that one starts from the anchor's file
     paths[2].unlink()
-    assert solve_many(jobs, zoo, workers=1, progress=False) == paths
+    assert solve_many(jobs, zoo, workers=1, progress=False, warm=True) == paths
     again = Policy.load(paths[2])
     assert again.meta["solver"]["start"] == "warm" and np.array_equal(again.table, policies[2].table)
+    # without warm (a sweep's default) every solve starts cold, to the same policy
+    paths[2].unlink()
+    solve_many(jobs, zoo, workers=1, progress=False)
+    cold = Policy.load(paths[2])
+    assert cold.meta["solver"]["start"] == "cold" and np.array_equal(cold.table, policies[2].table)
 
 
 def test_on_two_workers_the_first_solve_runs_alone_and_the_others_in_the_pool(tmp_path):
     # one grid: its first solve alone (every core for it), then the two others on two worker processes, each
     # sent the first one's solution
     jobs = [_job("lkv", 1, alpha_comf=c) for c in (0.05, 0.2, 0.5)]
-    paths = solve_many(jobs, tmp_path / "zoo", workers=2, progress=False)
+    paths = solve_many(jobs, tmp_path / "zoo", workers=2, progress=False, warm=True)
     policies = [Policy.load(p) for p in paths]
     assert [p.meta["solver"]["start"] for p in policies] == ["cold", "warm", "warm"]
     for job, pol in zip(jobs[1:], policies[1:]):

@@ -69,7 +69,7 @@ def calibrate(cases: list[Case], fold: np.ndarray, role: str, fold_tpm: dict[int
     folds = sorted(fold_tpm)
     t0 = time.perf_counter()
     jobs = [Job(candidate_config(role, c, base), fold_tpm[f]) for c in cands for f in folds]
-    files = solve_many(jobs, policies_dir(), scheduler, workers, progress)
+    files = solve_many(jobs, policies_dir(), scheduler, workers, progress, warm=True)  # folds, candidates: near
     solve_s = time.perf_counter() - t0
     err = np.zeros((len(cands), len(cases)))  # the error of case i under its own fold's policy of candidate c
     train = np.zeros((len(cands), len(folds)))
