@@ -261,6 +261,12 @@ ANSWERS = ("lkv/odom", "lcv/odom", "lkv/cmd", "lcv/cmd", "run/status")
     ("vehicle stopped mid-publish", {t: 23 for t in ANSWERS[:4]}, {}, (0.2, 2.0), ["lcv/odom"]),
     ("vehicle stopped before its acceleration", {t: 23 for t in ANSWERS[:4]}, {}, (1.6, 0.2), ["lkv/odom"]),
     ("supervisor stopped", {t: 23 for t in ANSWERS[:4]}, {}, (0.2, 0.3), ["run/status"]),
+    # both states in, no command and no status: the LKV stopped while it published its state, which reached this
+    # clock and neither driver nor the supervisor (seen in a fault matrix: both drivers and the supervisor named)
+    ("vehicle stopped mid-publish, its state here only", {"lkv/odom": 23, "lcv/odom": 23}, {}, (3.0, 0.2),
+     ["lkv/odom"]),
+    # ... and with the vehicles answering the repeats, the drivers that stopped are named
+    ("drivers stopped", {"lkv/odom": 23, "lcv/odom": 23}, {}, (0.2, 0.2), ["lkv/cmd", "lcv/cmd", "run/status"]),
 ])
 def test_the_clock_blames_the_participant_that_stopped(case, at_23, waiting, quiet, blamed):
     """Which of step 23's missing answers the clock names (``to_blame``), from what each participant last answered

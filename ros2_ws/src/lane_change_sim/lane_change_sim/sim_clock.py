@@ -65,18 +65,18 @@ def to_blame(k: int, seen: dict[str, int], waiting_for_cmd: dict[str, int], quie
     answers each repeat of the step).  Every answer of a step needs both vehicles' states, so a vehicle that did
     not move holds up the others and is named alone, unless it waits for its driver's command of step k - 1 (the
     driver stopped while publishing it: it reached this clock, not the vehicle), and then that driver is; the
-    supervisor is named only when no vehicle has fallen silent (one stopped after its state, before or while
-    publishing its acceleration, which the supervisor waits for, stops answering the repeats too)."""
+    supervisor or a driver is named only when no vehicle has fallen silent: every vehicle's state of step k reached
+    this clock, yet a vehicle stopped while it published reaches some readers, not others, and one stopped before
+    its acceleration holds up the supervisor; a live vehicle answers each repeat of the step, a stopped one does not."""
     missing = [t for t, s in seen.items() if s < k]
     waited_on = [f"{t.split('/')[0]}/cmd" for t in missing
                  if t.endswith("/odom") and waiting_for_cmd.get(t.split("/")[0]) == k - 1]
     stalled = [t for t in missing if t.endswith("/odom") and f"{t.split('/')[0]}/cmd" not in waited_on]
     missing = list(dict.fromkeys(waited_on + stalled or missing))
-    if missing == ["run/status"]:
-        # the supervisor judges a step once it has both vehicles' states and accelerations, and a vehicle stopped
-        # while it published reaches some readers, not others: this clock can have its state while the
-        # supervisor lacks it or its acceleration.  A vehicle silent through this clock's repeats of the step
-        # (every 0.5 s) is the one that stopped.
+    if not any(t.endswith("/odom") for t in missing):
+        # this clock has both vehicles' states of step k, but the drivers or the supervisor may lack one (a vehicle
+        # stopped while it published) or its acceleration.  A vehicle silent through this clock's repeats of the
+        # step (every 0.5 s) is the one that stopped.
         missing = [f"{r}/odom" for r in ROLES if quiet_s[r] > 1.5] or missing
     return missing
 
