@@ -23,7 +23,7 @@ def _job(role: str, seed: int, **weights: float) -> Job:
     return Job(MDPConfig.from_dict(d), tpm)
 
 
-def test_a_sweeps_solves_start_from_the_first_on_their_grid_and_equal_solves_of_their_own(tmp_path):
+def test_warm_solves_start_from_the_first_on_their_grid_and_equal_solves_of_their_own(tmp_path):
     # three LKV weight sets (the last with a TPM of its own, as a calibration's folds have), an LCV, and an LKV
     # on a finer grid: the first of each grid is solved cold, the others start from its solution
     jobs = [_job("lkv", 1, alpha_comf=c) for c in (0.05, 0.2)] + [_job("lkv", 2, alpha_comf=0.5), _job("lcv", 1)]
