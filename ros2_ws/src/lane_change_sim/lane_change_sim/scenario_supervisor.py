@@ -190,8 +190,7 @@ class ScenarioSupervisor(Node):
         k = step_at(m.stamp_ns, self.dt_ns)
         if k < self.k and self.trace.t:
             self._status(k)  # a repeated step: repeat the answer, and its markers (for an observer that joined late)
-            if self.shown is not None and self.shown[0] == k and self.marker_pub.get_subscription_count() > 0:
-                self.marker_pub.publish(self._markers(self.shown[1], k))
+            self._show(k)
             return
         self.states[role][k] = m
         self._advance()
@@ -208,16 +207,18 @@ class ScenarioSupervisor(Node):
                 self.trace.record(k * self.cfg.dt, s["lkv"], s["lcv"], self.cmds["lkv"], self.cmds["lcv"])
                 reason = self.trace.end_reason = self._judge_scene(k, s)
             self.shown = (k, s) if k % 5 == 0 or reason else None
-            markers = self.shown is not None and self.marker_pub.get_subscription_count() > 0
             if reason:  # the last markers before the end, on which the observers stop
-                if markers:
-                    self.marker_pub.publish(self._markers(s, k))
+                self._show(k)
                 self._finish(reason, k)
             else:  # the status first: the clock waits for it, nothing waits for the markers (0.25 ms to build and send)
                 self._status(k)
-                if markers:
-                    self.marker_pub.publish(self._markers(s, k))
+                self._show(k)
             self.k += 1
+
+    def _show(self, k: int) -> None:
+        """Step k's markers, if it is the latest step with markers and something reads them."""
+        if self.shown is not None and self.shown[0] == k and self.marker_pub.get_subscription_count() > 0:
+            self.marker_pub.publish(self._markers(self.shown[1], k))
 
     def _judge_scene(self, k: int, s: dict) -> str | None:
         """The scene judge's verdict on step k: collision, or at the last step completed / timeout."""
